@@ -1,0 +1,1 @@
+"""gaitpref services: optimizer_worker, learner, robot_bridge, and the operator CLI."""

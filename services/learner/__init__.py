@@ -1,0 +1,1 @@
+"""gaitpref learner service."""

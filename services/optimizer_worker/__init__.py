@@ -1,0 +1,1 @@
+"""gaitpref optimizer_worker service."""

@@ -1,0 +1,1 @@
+"""gaitpref robot_bridge service."""

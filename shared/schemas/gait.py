@@ -1,0 +1,145 @@
+"""Wire schemas of a gait solve: the request a worker takes and the result it returns.
+
+Conventions (shared with the robot bridge and the simulated controller):
+
+* State ``x = [q; v]`` (14) with ``q`` in :data:`shared.robot_model.JOINT_NAMES` order. At
+  ``x0`` (post-impact) the **right** leg is the stance leg, its toe at the origin.
+* ``alpha`` is ``(4, 6)``: row ``i`` is the 5th-order Bezier polynomial of actuated joint
+  ``q[3 + i]`` (left hip, left knee, right hip, right knee), columns ``alpha_0 .. alpha_5``.
+* Phase ``tau = (theta(q) - theta_plus) / (theta_minus - theta_plus)`` with
+  ``theta = c q`` (:meth:`shared.robot_model.AmberParams.phase_coefficients`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+SCHEMA_VERSION = 1
+
+Vector5 = Annotated[list[float], Field(min_length=5, max_length=5)]
+Vector14 = Annotated[list[float], Field(min_length=14, max_length=14)]
+
+
+class SolverOptions(BaseModel):
+    """Knobs of the HZD gait NLP and of IPOPT. Hashed into cache keys."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    n_nodes: Annotated[int, Field(ge=5, le=200)] = 20
+    scheme: Literal["hermite_simpson", "trapezoidal"] = "hermite_simpson"
+    tol: Annotated[float, Field(gt=0)] = 1e-6
+    constr_viol_tol: Annotated[float, Field(gt=0)] = 1e-6
+    max_iter: Annotated[int, Field(ge=1)] = 500
+    max_wall_time_s: Annotated[float, Field(gt=0)] = 120.0
+    #: Half-widths delta of the essential constraints a - delta <= p(X) <= a + delta, project
+    #: order. The paper's code: +-0.005 on velocity, impact velocity and step length; tau_c is
+    #: where the clearance is enforced (exact), the clearance is a lower bound (delta unused).
+    delta: Vector5 = Field(default_factory=lambda: [0.005, 0.0, 0.0, 0.005, 0.005])
+    epsilon: Annotated[float, Field(gt=0)] = 15.0
+    step_time_bounds_s: tuple[float, float] = (0.3, 1.2)
+    min_normal_force_n: Annotated[float, Field(ge=0)] = 10.0
+    print_level: Annotated[int, Field(ge=0, le=12)] = 0
+
+    def options_hash(self) -> str:
+        """Stable hash of every option that changes the solution (print level excluded)."""
+        data = self.model_dump(mode="json", exclude={"print_level", "max_wall_time_s"})
+        blob = json.dumps(data, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+class WarmStart(BaseModel):
+    """A previous solution of the same NLP (same model id, same options hash)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    x: list[float]
+    lam_g: list[float] | None = None
+    lam_x: list[float] | None = None
+
+
+class GaitRequest(BaseModel):
+    """Task argument of ``solve_gait``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.gait_request"] = "gaitpref.gait_request"
+    schema_version: Literal[1] = 1
+    action: Vector5
+    options: SolverOptions = Field(default_factory=SolverOptions)
+    #: Cache key of a solution to warm-start from (the worker fetches it); None = cold or auto.
+    warm_start_id: str | None = None
+    request_id: str | None = None
+
+
+class EssentialValues(BaseModel):
+    """The achieved essential-constraint values p(X), project order."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    velocity_mps: float
+    clearance_tau: float
+    min_clearance_m: float
+    impact_velocity_mps: float
+    step_length_m: float
+
+    def as_list(self) -> list[float]:
+        return [
+            self.velocity_mps,
+            self.clearance_tau,
+            self.min_clearance_m,
+            self.impact_velocity_mps,
+            self.step_length_m,
+        ]
+
+
+class Stability(BaseModel):
+    """Eigenvalues of the numerically linearized Poincare map of the closed-loop gait."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    eigenvalues_abs: list[float]
+    max_abs_eigenvalue: float
+    stable: bool
+
+
+class GaitResult(BaseModel):
+    """Result of one gait solve. ``success=False`` is a result, never an exception."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.gait_result"] = "gaitpref.gait_result"
+    schema_version: Literal[1] = 1
+    model_id: str
+    options_hash: str
+    action: Vector5
+    success: bool
+    status: str
+    message: str
+    iterations: int
+    wall_time_s: float
+    max_violation: float
+    alpha: Annotated[list[list[float]], Field(min_length=4, max_length=4)]
+    step_time_s: float
+    theta_plus: float
+    theta_minus: float
+    x0: Vector14
+    essential: EssentialValues
+    mcot: float
+    peak_torque_nm: float
+    min_normal_force_n: float
+    max_friction_ratio: float
+    stability: Stability | None = None
+    warm_started: bool = False
+    warm_start: WarmStart | None = None
+    request_id: str | None = None
+
+    @field_validator("alpha")
+    @classmethod
+    def _alpha_shape(cls, v: list[list[float]]) -> list[list[float]]:
+        if any(len(row) != 6 for row in v):
+            raise ValueError("alpha must be 4 rows of 6 Bezier coefficients")
+        return v
