@@ -106,6 +106,28 @@ class Stability(BaseModel):
     stable: bool
 
 
+class GaitTrajectory(BaseModel):
+    """The solved step at every collocation point (K points, mesh and midpoints in time order).
+
+    Enough to re-evaluate every NLP constraint independently and to warm-start a neighbour.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    t_s: list[float]
+    #: ``(K, 7)`` positions, velocities, accelerations.
+    q: list[list[float]]
+    v: list[list[float]]
+    a: list[list[float]]
+    #: ``(K, 4)`` joint torques of the actuated joints in q order [N m].
+    u_nm: list[list[float]]
+    #: ``(K, 2)`` stance-toe contact force ``[f_x, f_z]`` in the world frame [N].
+    contact_force_n: list[list[float]]
+    #: Pre-impact state ``x(T)`` (14) and the swing-toe impact impulse ``[F_x, F_z]`` [N s].
+    x_minus: Vector14
+    impact_impulse_ns: Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
 class GaitResult(BaseModel):
     """Result of one gait solve. ``success=False`` is a result, never an exception."""
 
@@ -132,6 +154,7 @@ class GaitResult(BaseModel):
     peak_torque_nm: float
     min_normal_force_n: float
     max_friction_ratio: float
+    trajectory: GaitTrajectory | None = None
     stability: Stability | None = None
     warm_started: bool = False
     warm_start: WarmStart | None = None
