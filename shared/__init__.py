@@ -1,1 +1,1 @@
-"""Code shared by every gaitpref service: wire schemas, the robot model, the action space, errors."""
+"""Shared by every gaitpref service: wire schemas, robot model, action space, errors."""

@@ -149,7 +149,7 @@ class ActionSpace(BaseModel):
 
     def snap(self, action: npt.ArrayLike) -> FloatArray:
         """Nearest grid action (per coordinate), shape ``(dim,)``."""
-        a = self.validate(action)
+        a = self.check(action)
         k = np.round((a - self.lower) / self.discretization)
         k = np.clip(k, 0, np.array(self.grid_shape) - 1)
         return np.round(self.lower + k * self.discretization, 12)
@@ -171,7 +171,7 @@ class ActionSpace(BaseModel):
         a = np.asarray(action, dtype=float)
         return bool(np.all(a >= self.lower - tol) and np.all(a <= self.upper + tol))
 
-    def validate(self, action: npt.ArrayLike, *, field: str = "action") -> FloatArray:
+    def check(self, action: npt.ArrayLike, *, field: str = "action") -> FloatArray:
         """Return ``action`` as a ``(dim,)`` float array, or raise :class:`InputError`.
 
         The error names the offending coordinate, its bounds and the fix.
@@ -179,7 +179,9 @@ class ActionSpace(BaseModel):
         try:
             a = np.asarray(action, dtype=float).reshape(-1)
         except (TypeError, ValueError) as exc:
-            raise InputError(field, f"not a numeric vector ({exc})", f"pass {self.dim} numbers")
+            raise InputError(
+                field, f"not a numeric vector ({exc})", f"pass {self.dim} numbers"
+            ) from exc
         if a.shape != (self.dim,):
             raise InputError(
                 field,
@@ -198,5 +200,5 @@ class ActionSpace(BaseModel):
         return a
 
     def as_dict(self, action: npt.ArrayLike) -> dict[str, float]:
-        a = self.validate(action)
+        a = self.check(action)
         return {n: float(v) for n, v in zip(self.names, a, strict=True)}

@@ -54,7 +54,8 @@ def _combine(alpha: Any, basis: list[Any]) -> Any:
         return alpha @ np.array(basis, dtype=float)
     import casadi as ca
 
-    return ca.vertcat(*[sum(alpha[i, k] * basis[k] for k in range(len(basis))) for i in range(rows)])
+    n = len(basis)
+    return ca.vertcat(*[sum(alpha[i, k] * basis[k] for k in range(n)) for i in range(rows)])
 
 
 def evaluate(alpha: Any, tau: Any) -> Any:
