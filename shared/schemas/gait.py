@@ -158,6 +158,10 @@ class GaitResult(BaseModel):
     stability: Stability | None = None
     warm_started: bool = False
     warm_start: WarmStart | None = None
+    #: Served from the gait cache (no solve), set by the optimizer workers.
+    cache_hit: bool = False
+    #: Cache id of the gait this solve was warm-started from (None = cold).
+    warm_start_id: str | None = None
     request_id: str | None = None
 
     @field_validator("alpha")
