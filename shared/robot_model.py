@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from functools import cached_property
 from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
@@ -107,9 +106,13 @@ class AmberParams(BaseModel):
         h, k = self.hip_limits_rad, self.knee_limits_rad
         return np.array([h[1], k[1], h[1], k[1]])
 
-    @cached_property
+    @property
     def model_id(self) -> str:
-        """Stable hash of every parameter: gaits and caches are keyed by it."""
+        """Stable hash of every parameter: gaits and caches are keyed by it.
+
+        A plain property, not a cached one: ``model_copy(update=...)`` copies the instance
+        ``__dict__``, so a cached hash would leak into a copy with different parameters.
+        """
         blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
         return f"{self.name}-{hashlib.sha256(blob).hexdigest()[:16]}"
 
