@@ -199,6 +199,55 @@ class ActionSpace(BaseModel):
                 )
         return a
 
+    # ---- vectorised helpers (learner) --------------------------------------------------------
+    @property
+    def span(self) -> FloatArray:
+        """``(dim,)`` ``upper - lower`` (1 where a parameter is fixed)."""
+        return np.where(self.upper > self.lower, self.upper - self.lower, 1.0)
+
+    def from_normalized(self, unit: npt.ArrayLike) -> FloatArray:
+        """Inverse of :meth:`normalized`; works on ``(..., dim)`` arrays."""
+        return self.lower + np.asarray(unit, dtype=float) * self.span
+
+    def grid_point(self, index: Sequence[int]) -> FloatArray:
+        """Grid action with per-parameter grid indices ``index`` (length ``dim``)."""
+        if len(index) != self.dim:
+            raise InputError("index", f"has {len(index)} entries", f"pass {self.dim} indices")
+        shape = self.grid_shape
+        for i, (k, m) in enumerate(zip(index, shape, strict=True)):
+            if not 0 <= int(k) < m:
+                raise InputError(
+                    f"index.{self.names[i]}", f"{k} is outside [0, {m})", "pass a grid index"
+                )
+        return np.round(self.lower + np.asarray(index, dtype=float) * self.discretization, 12)
+
+    def snap_many(self, actions: npt.ArrayLike) -> FloatArray:
+        """Nearest grid action of each row of ``actions`` ``(k, dim)``; returns ``(k, dim)``.
+
+        Rows are clipped to the bounds first (no validation: use :meth:`check` for input).
+        """
+        a = np.atleast_2d(np.asarray(actions, dtype=float))
+        k = np.round((a - self.lower) / self.discretization)
+        k = np.clip(k, 0, np.array(self.grid_shape) - 1)
+        return np.round(self.lower + k * self.discretization, 12)
+
+    def grid_indices(self, actions: npt.ArrayLike) -> npt.NDArray[np.int64]:
+        """Flat C-order index into :meth:`grid` of the nearest grid action of each row ``(k,)``."""
+        a = np.atleast_2d(np.asarray(actions, dtype=float))
+        k = np.round((a - self.lower) / self.discretization).astype(np.int64)
+        k = np.clip(k, 0, np.array(self.grid_shape) - 1)
+        return np.asarray(np.ravel_multi_index(tuple(k.T), self.grid_shape), dtype=np.int64)
+
+    def random_grid_actions(
+        self, rng: np.random.Generator, n: int, *, distinct: bool = True
+    ) -> FloatArray:
+        """``(n, dim)`` uniformly random grid actions (distinct if ``distinct``)."""
+        if distinct and n > self.grid_size:
+            raise InputError("n", f"{n} > {self.grid_size} grid actions", "ask for fewer")
+        flat = rng.choice(self.grid_size, size=n, replace=not distinct)
+        idx = np.stack(np.unravel_index(np.asarray(flat), self.grid_shape), axis=1)
+        return np.round(self.lower + idx * self.discretization, 12)
+
     def as_dict(self, action: npt.ArrayLike) -> dict[str, float]:
         a = self.check(action)
         return {n: float(v) for n, v in zip(self.names, a, strict=True)}

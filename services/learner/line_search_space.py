@@ -1,0 +1,112 @@
+"""Random lines through the best action: the LineCoSpar subspace ``L``.
+
+Paper: Tucker et al., ICRA 2021, Sec. IV-C and Algorithm 1 (after LineCoSpar, Tucker et al.
+2020): each iteration restricts the search to a random line through the current best action
+``a*``, discretized, and samples over ``S = L u E``.
+
+Two constructions are provided:
+
+* :func:`paper_line` -- the paper's released code: the direction points from ``a*`` to a random
+  grid action (a unit vector in raw units, so it is dominated by the widest-ranged parameters),
+  and the line points are ``a* + n (delta * u)`` for integer ``n`` (``delta`` = the
+  discretization, elementwise), kept while inside the bounds and **not** snapped to the grid.
+* :func:`isotropic_line` -- ours: a direction uniform on the sphere in units of grid steps,
+  points every ``step`` grid steps, optionally snapped to the grid and de-duplicated (so gaits
+  can be cached and re-used).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from shared.action_space import ActionSpace
+from shared.errors import InputError
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def points_along(
+    origin: FloatArray, step: FloatArray, lower: FloatArray, upper: FloatArray, *, tol: float = 0.0
+) -> FloatArray:
+    """All points ``origin + n * step`` (``n`` integer) inside ``[lower - tol, upper + tol]``.
+
+    Args:
+        origin: ``(d,)`` a point inside the bounds (included, at its position in the order).
+        step: ``(d,)`` non-zero step vector, same units as ``origin``.
+        lower: ``(d,)`` lower bounds.
+        upper: ``(d,)`` upper bounds.
+        tol: slack on the bounds (0 = the paper's strict test).
+
+    Returns:
+        ``(k, d)`` points ordered by ``n`` from most negative to most positive.
+    """
+    if not np.any(step != 0.0):
+        raise InputError("step", "is the zero vector", "pass a non-zero line step")
+    # largest n >= 0 with origin + n step inside, per direction, by the closed form per coordinate
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hi = np.where(step > 0, (upper + tol - origin) / step, (lower - tol - origin) / step)
+        lo = np.where(step > 0, (lower - tol - origin) / step, (upper + tol - origin) / step)
+    nz = step != 0.0
+    n_max = int(np.floor(np.min(hi[nz]) + 1e-12))
+    n_min = int(np.ceil(np.max(lo[nz]) - 1e-12))
+    ns = np.arange(min(n_min, 0), max(n_max, 0) + 1)
+    pts = origin[None, :] + ns[:, None] * step[None, :]
+    inside = np.all((pts >= lower - tol) & (pts <= upper + tol), axis=1) | (ns == 0)
+    return np.asarray(pts[inside], dtype=float)
+
+
+def paper_line(space: ActionSpace, best: FloatArray, rng: np.random.Generator) -> FloatArray:
+    """The paper code's line through ``best`` (raw units, off-grid points).
+
+    Args:
+        space: the action space.
+        best: ``(d,)`` the anchor ``a*`` [raw units].
+        rng: random generator (draws one grid index).
+
+    Returns:
+        ``(k, d)`` line points, including ``best``.
+    """
+    grid_shape = space.grid_shape
+    while True:
+        idx = np.unravel_index(int(rng.integers(space.grid_size)), grid_shape)
+        target = space.grid_point(tuple(int(i) for i in idx))
+        diff = target - best
+        norm = float(np.linalg.norm(diff))
+        if norm > 1e-12:
+            break
+    u = diff / norm
+    return points_along(best, space.discretization * u, space.lower, space.upper)
+
+
+def isotropic_line(
+    space: ActionSpace,
+    best: FloatArray,
+    rng: np.random.Generator,
+    *,
+    step_grid_units: float = 0.5,
+    snap: bool = True,
+) -> FloatArray:
+    """A uniformly random line through ``best``, isotropic in units of grid steps.
+
+    Args:
+        space: the action space.
+        best: ``(d,)`` the anchor ``a*`` [raw units].
+        rng: random generator (draws ``d`` normals).
+        step_grid_units: spacing of the points along the line, in grid steps (Euclidean).
+        snap: snap the points to the grid and drop duplicates (``best`` stays first-class).
+
+    Returns:
+        ``(k, d)`` line points [raw units], including ``best`` (snapped if ``snap``).
+    """
+    if not step_grid_units > 0.0:
+        raise InputError("step_grid_units", f"is {step_grid_units}", "pass a positive spacing")
+    u = rng.standard_normal(space.dim)
+    u /= np.linalg.norm(u)
+    step = step_grid_units * u * space.discretization
+    pts = points_along(best, step, space.lower, space.upper, tol=1e-9)
+    if not snap:
+        return pts
+    snapped = space.snap_many(np.clip(pts, space.lower, space.upper))
+    _, first = np.unique(space.grid_indices(snapped), return_index=True)
+    return np.asarray(snapped[np.sort(first)], dtype=float)

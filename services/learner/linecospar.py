@@ -1,0 +1,387 @@
+"""LineCoSparNLP: preference-based learning of HZD gait-design actions.
+
+Paper: Tucker, Cheng, Novoseller, Cheng, Yue, Burdick, Ames, "Preference-Based Learning for
+User-Guided HZD Gait Generation on Bipedal Walking Robots", ICRA 2021, Algorithm 1:
+
+1. the first batch is uniformly random on the grid;
+2. after feedback, fit the preference GP (Laplace) over the executed actions ``E``;
+   ``a*_i`` = argmax of the posterior mean over ``E``;
+3. draw random lines ``L`` through ``a*``; posterior over ``S = L u E``;
+4. Thompson self-sparring: ``n`` distinct argmaxes of posterior draws over ``S``.
+
+``LineCoSparNLP(space)`` runs the default configuration, ``LineCoSparNLP.paper(space)`` the
+paper's released algorithm (see :mod:`services.learner.config`). The whole state, including the
+random generator, round-trips through JSON (:meth:`LineCoSparNLP.to_json`,
+:meth:`LineCoSparNLP.from_json`); a restored learner proposes the same next batch.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from services.learner.config import LearnerConfig
+from services.learner.feedback import FeedbackPolicy, parse_feedback
+from services.learner.hyperparameters import HyperPrior, fit_hyperparameters
+from services.learner.kernels import SquaredExponentialARD
+from services.learner.likelihoods import make_link
+from services.learner.line_search_space import isotropic_line, paper_line
+from services.learner.preference_gp import Comparisons, LaplacePosterior, laplace_fit
+from services.learner.thompson import self_sparring_batch
+from shared.action_space import ActionSpace
+from shared.errors import InputError
+
+FloatArray = npt.NDArray[np.float64]
+
+STATE_SCHEMA = "gaitpref.learner_state/1"
+
+
+@dataclass(frozen=True)
+class PosteriorSummary:
+    """The Laplace posterior over the executed actions.
+
+    Attributes:
+        actions: ``(n, dim)`` executed actions [raw units, project order].
+        mean: ``(n,)`` posterior mean utility.
+        cov: ``(n, n)`` posterior covariance.
+        best_index: index of ``a*`` in ``actions``.
+        lengthscales: ``(dim,)`` kernel lengthscales [raw units].
+        signal_variance: kernel ``sigma_f^2``.
+    """
+
+    actions: FloatArray
+    mean: FloatArray
+    cov: FloatArray
+    best_index: int
+    lengthscales: FloatArray
+    signal_variance: float
+
+
+class LineCoSparNLP:
+    """Ask/tell preference learner over an :class:`~shared.action_space.ActionSpace`.
+
+    Args:
+        space: the action space.
+        n_per_iteration: gaits per batch (``>= 2``; ``C(n, 2)`` comparisons per batch).
+        random_seed: seed of the learner's random generator.
+        config: the configuration (default: :class:`LearnerConfig()`, ours).
+    """
+
+    def __init__(
+        self,
+        space: ActionSpace,
+        n_per_iteration: int = 2,
+        random_seed: int = 0,
+        *,
+        config: LearnerConfig | None = None,
+    ) -> None:
+        if isinstance(n_per_iteration, bool) or not isinstance(n_per_iteration, int):
+            raise InputError("n_per_iteration", f"is {n_per_iteration!r}", "pass an int >= 2")
+        if n_per_iteration < 2:
+            raise InputError("n_per_iteration", f"is {n_per_iteration}", "pass an int >= 2")
+        self.space = space
+        self.n_per_iteration = n_per_iteration
+        self.random_seed = int(random_seed)
+        self.config = config or LearnerConfig()
+        cfg = self.config
+        if cfg.lengthscales is not None and len(cfg.lengthscales) != space.dim:
+            raise InputError(
+                "config.lengthscales",
+                f"has {len(cfg.lengthscales)} values for {space.dim} parameters",
+                "give one lengthscale per action parameter",
+            )
+        self._link = make_link(cfg.link, cfg.preference_noise)
+        self._policy = FeedbackPolicy(
+            failed_lose_to_walking=cfg.failed_lose_to_walking, tie_weight=cfg.tie_weight
+        )
+        ls = cfg.lengthscales or (cfg.lengthscale_prior_median,) * space.dim
+        self._kernel = SquaredExponentialARD(
+            signal_variance=cfg.signal_variance, lengthscales=tuple(ls), jitter=cfg.jitter
+        )
+        self._prior = HyperPrior(
+            lengthscale_median=(cfg.lengthscale_prior_median,) * space.dim
+            if cfg.coordinates == "normalized"
+            else tuple(ls),
+            lengthscale_log_sd=cfg.lengthscale_prior_log_sd,
+            signal_variance_median=cfg.signal_variance,
+            signal_variance_log_sd=cfg.signal_variance_prior_log_sd,
+        )
+        self._rng = np.random.default_rng(self.random_seed)
+        self._actions: list[FloatArray] = []
+        self._failures: list[int] = []  # failed executions per action
+        self._comparisons: list[tuple[int, int, float, str]] = []  # winner, loser, weight, kind
+        self._ties: list[tuple[int, int]] = []
+        self._best_history: list[int] = []
+        self._pending: list[FloatArray] | None = None
+        self._iteration = 0
+        self._post: LaplacePosterior | None = None
+
+    # ---- constructors ----------------------------------------------------------------------
+    @classmethod
+    def paper(
+        cls, space: ActionSpace, n_per_iteration: int = 2, random_seed: int = 0, **overrides: Any
+    ) -> LineCoSparNLP:
+        """The paper's released algorithm (:meth:`LearnerConfig.paper`)."""
+        return cls(
+            space, n_per_iteration, random_seed, config=LearnerConfig.paper(space, **overrides)
+        )
+
+    # ---- properties ------------------------------------------------------------------------
+    @property
+    def iteration(self) -> int:
+        """Number of batches told so far."""
+        return self._iteration
+
+    @property
+    def kernel(self) -> SquaredExponentialARD:
+        """Current kernel (in the configured coordinates)."""
+        return self._kernel
+
+    @property
+    def n_comparisons(self) -> int:
+        return len(self._comparisons)
+
+    # ---- internals -------------------------------------------------------------------------
+    def _to_kernel(self, X: FloatArray) -> FloatArray:
+        if self.config.coordinates == "normalized":
+            return np.asarray(self.space.normalized(X), dtype=float)
+        return X
+
+    def _executed(self) -> FloatArray:
+        return np.asarray(self._actions, dtype=float).reshape(-1, self.space.dim)
+
+    def _comps(self) -> Comparisons:
+        pairs = [(w, l) for w, l, _, _ in self._comparisons]
+        weights = [c for _, _, c, _ in self._comparisons]
+        tw = self._policy.tie_weight
+        if tw > 0.0:
+            for a, b in self._ties:
+                pairs += [(a, b), (b, a)]
+                weights += [0.5 * tw, 0.5 * tw]
+        return Comparisons.from_pairs(np.asarray(pairs, dtype=np.int64).reshape(-1, 2), weights)
+
+    def _posterior(self) -> LaplacePosterior:
+        if self._post is None:
+            K = self._kernel.gram(self._to_kernel(self._executed()))
+            self._post = laplace_fit(K, self._comps(), self._link)
+        return self._post
+
+    def _best_index(self, post: LaplacePosterior) -> int:
+        if self.config.best_rule == "lcb":
+            sd = np.sqrt(np.clip(np.diag(post.covariance()), 0.0, None))
+            return int(np.argmax(post.mean - self.config.best_lcb_beta * sd))
+        return int(np.argmax(post.mean))
+
+    def _index_of(self, action: FloatArray) -> int | None:
+        for i, a in enumerate(self._actions):
+            if np.array_equal(a, action):
+                return i
+        return None
+
+    def _lines(self, anchor: FloatArray) -> FloatArray:
+        cfg = self.config
+        parts = []
+        for _ in range(cfg.n_lines):
+            if cfg.line_kind == "paper":
+                parts.append(paper_line(self.space, anchor, self._rng))
+            else:
+                parts.append(
+                    isotropic_line(
+                        self.space,
+                        anchor,
+                        self._rng,
+                        step_grid_units=cfg.line_step_grid_units,
+                        snap=cfg.snap_to_grid,
+                    )
+                )
+        return np.concatenate(parts, axis=0)
+
+    # ---- ask / tell ------------------------------------------------------------------------
+    def ask(self) -> list[FloatArray]:
+        """The next batch: ``n_per_iteration`` distinct actions, each ``(dim,)`` [raw units].
+
+        Asking again before :meth:`tell` returns the same batch.
+        """
+        if self._pending is None:
+            self._pending = self._propose()
+        return [a.copy() for a in self._pending]
+
+    def _propose(self) -> list[FloatArray]:
+        n = self.n_per_iteration
+        if not self._actions:
+            pts = self.space.random_grid_actions(self._rng, n)
+            return [np.asarray(p, dtype=float) for p in pts]
+        post = self._posterior()
+        lag = self.config.line_anchor_lag
+        hist = self._best_history
+        anchor_idx = hist[-lag] if len(hist) >= lag else hist[-1]
+        anchor = self._actions[anchor_idx]
+        E = self._executed()
+        L = self._lines(anchor)
+        # S = E u L without duplicates (line points equal to an executed action are dropped)
+        keep = [i for i in range(len(L)) if not np.any(np.all(L[i] == E, axis=1))]
+        L = L[keep]
+        if L.size:
+            _, first = np.unique(L, axis=0, return_index=True)
+            L = L[np.sort(first)]
+        S = np.concatenate([E, L], axis=0)
+        Sk = self._to_kernel(S)
+        Ek = self._to_kernel(E)
+        K_es = self._kernel(Ek, Sk)
+        K_ss = self._kernel.gram(Sk)
+        mean, cov = post.predict(K_es, K_ss)
+        assert cov is not None
+        n_eff = min(n, S.shape[0])
+        idx = self_sparring_batch(
+            mean, cov, n_eff, self._rng, max_draws=self.config.max_thompson_draws
+        )
+        return [np.asarray(S[i], dtype=float).copy() for i in idx]
+
+    def tell(
+        self,
+        prefs: Any,
+        *,
+        failed: Any = None,
+        ties: Any = None,
+    ) -> None:
+        """Record the feedback on the pending batch (from :meth:`ask`).
+
+        Args:
+            prefs: ``(winner, loser)`` pairs of batch indices; ``[]`` (with no ``failed`` and
+                no ``ties``) = no preference among the batch.
+            failed: batch indices of gaits whose solve failed or that fell; under the default
+                policy each loses to every walking gait of the batch.
+            ties: explicit "no preference" pairs (batch indices).
+
+        Raises:
+            InputError: no pending batch, or bad feedback (the message names the field); the
+                learner's state is then unchanged.
+        """
+        if self._pending is None:
+            raise InputError("batch", "no pending batch", "call ask() before tell()")
+        batch = self._pending
+        fb = parse_feedback(len(batch), prefs, failed=failed, ties=ties, policy=self._policy)
+        # ---- commit (nothing below raises on user input) ----
+        local_to_global: list[int] = []
+        for a in batch:
+            j = self._index_of(a)
+            if j is None:
+                self._actions.append(a.copy())
+                self._failures.append(0)
+                j = len(self._actions) - 1
+            local_to_global.append(j)
+        for i in fb.failed:
+            self._failures[local_to_global[i]] += 1
+        for w, l in fb.preferences:
+            self._comparisons.append((local_to_global[w], local_to_global[l], 1.0, "preference"))
+        for w, l in fb.failure_pairs:
+            self._comparisons.append((local_to_global[w], local_to_global[l], 1.0, "failed"))
+        for t0, t1 in fb.ties:
+            self._ties.append((local_to_global[t0], local_to_global[t1]))
+        self._pending = None
+        self._iteration += 1
+        self._post = None
+        if self.config.fit_hyperparameters and len(self._comps()) > 0:
+            fit = fit_hyperparameters(
+                self._to_kernel(self._executed()),
+                self._comps(),
+                self._link,
+                self._prior,
+                start=self._kernel,
+                max_iter=self.config.hyper_max_iter,
+            )
+            self._kernel = fit.kernel
+        self._best_history.append(self._best_index(self._posterior()))
+
+    # ---- results ---------------------------------------------------------------------------
+    def best(self) -> FloatArray:
+        """``a*``: ``(dim,)`` the best executed action so far [raw units]."""
+        if not self._best_history:
+            raise InputError("best", "no feedback yet", "call ask() and tell() first")
+        return self._actions[self._best_history[-1]].copy()
+
+    def posterior(self) -> PosteriorSummary:
+        """Executed actions with the posterior mean and covariance over them."""
+        if not self._best_history:
+            raise InputError("posterior", "no feedback yet", "call ask() and tell() first")
+        post = self._posterior()
+        ls_raw = np.asarray(self._kernel.lengthscales, dtype=float)
+        if self.config.coordinates == "normalized":
+            ls_raw = ls_raw * self.space.span
+        return PosteriorSummary(
+            actions=self._executed(),
+            mean=post.mean.copy(),
+            cov=post.covariance(),
+            best_index=self._best_history[-1],
+            lengthscales=ls_raw,
+            signal_variance=self._kernel.signal_variance,
+        )
+
+    # ---- persistence -----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """The whole state as JSON-compatible data (floats round-trip exactly)."""
+        return {
+            "schema": STATE_SCHEMA,
+            "space": self.space.model_dump(mode="json"),
+            "n_per_iteration": self.n_per_iteration,
+            "random_seed": self.random_seed,
+            "config": self.config.model_dump(mode="json"),
+            "kernel": {
+                "signal_variance": self._kernel.signal_variance,
+                "lengthscales": list(self._kernel.lengthscales),
+                "jitter": self._kernel.jitter,
+            },
+            "actions": [a.tolist() for a in self._actions],
+            "failures": list(self._failures),
+            "comparisons": [[w, l, c, k] for w, l, c, k in self._comparisons],
+            "ties": [list(t) for t in self._ties],
+            "best_history": list(self._best_history),
+            "pending": None if self._pending is None else [a.tolist() for a in self._pending],
+            "iteration": self._iteration,
+            "rng": self._rng.bit_generator.state,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.state_dict())
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> LineCoSparNLP:
+        """Rebuild a learner from :meth:`state_dict` output."""
+        if state.get("schema") != STATE_SCHEMA:
+            raise InputError(
+                "schema", f"is {state.get('schema')!r}", f"pass a {STATE_SCHEMA} state"
+            )
+        try:
+            space = ActionSpace.model_validate(state["space"])
+            cfg = LearnerConfig.model_validate(state["config"])
+            obj = cls(space, int(state["n_per_iteration"]), int(state["random_seed"]), config=cfg)
+            k = state["kernel"]
+            obj._kernel = SquaredExponentialARD(
+                signal_variance=float(k["signal_variance"]),
+                lengthscales=tuple(float(v) for v in k["lengthscales"]),
+                jitter=float(k["jitter"]),
+            )
+            obj._actions = [np.asarray(a, dtype=float) for a in state["actions"]]
+            obj._failures = [int(v) for v in state["failures"]]
+            obj._comparisons = [
+                (int(w), int(l), float(c), str(kind)) for w, l, c, kind in state["comparisons"]
+            ]
+            obj._ties = [(int(a), int(b)) for a, b in state["ties"]]
+            obj._best_history = [int(i) for i in state["best_history"]]
+            pend = state["pending"]
+            obj._pending = None if pend is None else [np.asarray(a, dtype=float) for a in pend]
+            obj._iteration = int(state["iteration"])
+            obj._rng.bit_generator.state = state["rng"]
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError("state", f"is malformed ({exc!r})", "pass to_json() output") from exc
+        return obj
+
+    @classmethod
+    def from_json(cls, text: str) -> LineCoSparNLP:
+        return cls.from_state(json.loads(text))
