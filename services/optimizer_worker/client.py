@@ -1,0 +1,406 @@
+"""Learner-side client of the optimizer workers: submit a batch of actions, collect the gaits.
+
+:func:`submit_batch` serves what the gait cache already holds at once and sends the rest as one
+Celery group; the returned :class:`BatchHandle` yields the gaits as they complete (with a progress
+callback), returns them in submission order, waits with a timeout and cancels a stale batch.
+
+The client never hangs on a dead Redis: every Redis call has a socket timeout, an unreachable
+Redis is retried with exponential backoff for ``WorkerSettings.connect_timeout_s`` and then
+reported as :class:`shared.errors.ServiceUnavailableError`, and every wait has a deadline
+(:class:`shared.errors.BatchTimeoutError`). If the broker restarts mid-batch (its ``run_id``
+changes, or it was unreachable for a while) the tasks not yet finished are published again with
+the same task ids: a broker without persistence has lost them, and a duplicate of a task that
+did survive is served by the cache's single flight, not solved twice.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+import redis
+from celery import Celery, group
+from kombu.exceptions import OperationalError
+
+from services.optimizer_worker.cache import TRANSIENT_REDIS_ERRORS, GaitCache
+from services.optimizer_worker.celery_app import SOLVE_TASK_NAME, make_app
+from services.optimizer_worker.settings import WorkerSettings
+from shared.action_space import ActionSpace
+from shared.errors import BatchTimeoutError, ServiceUnavailableError
+from shared.robot_model import AmberParams
+from shared.schemas.gait import GaitRequest, GaitResult, SolverOptions
+
+T = TypeVar("T")
+
+_UNAVAILABLE_ERRORS: tuple[type[Exception], ...] = (*TRANSIENT_REDIS_ERRORS, OperationalError)
+_PENDING_STATES = frozenset({"PENDING", "RECEIVED", "STARTED", "RETRY"})
+
+
+@dataclass(frozen=True)
+class GaitOutcome:
+    """One gait of a batch: its result, or why there is none."""
+
+    #: Position in the submitted batch.
+    index: int
+    action: tuple[float, ...]
+    #: Celery task id (None if served from the cache by the client).
+    task_id: str | None
+    result: GaitResult | None
+    #: ``"<ExceptionType>: message"`` of a failed task (e.g. the hard time limit), else None.
+    error: str | None = None
+    exception: BaseException | None = None
+
+    @property
+    def success(self) -> bool:
+        """A converged gait."""
+        return self.result is not None and self.result.success
+
+    @property
+    def cache_hit(self) -> bool:
+        return self.result is not None and self.result.cache_hit
+
+
+ProgressCallback = Callable[[GaitOutcome, int, int], None]
+"""``callback(outcome, n_done, n_total)``, called once per gait as it completes."""
+
+
+class _Backoff:
+    """Retry ``fn`` on transient Redis errors with exponential backoff, for ``budget_s``."""
+
+    def __init__(
+        self,
+        *,
+        budget_s: float,
+        what: str,
+        clock: Callable[[], float],
+        sleep: Callable[[float], None],
+    ) -> None:
+        self.budget_s = budget_s
+        self.what = what
+        self.clock = clock
+        self.sleep = sleep
+
+    def __call__(self, fn: Callable[[], T], *, deadline: float | None = None) -> T:
+        start = self.clock()
+        limit = start + self.budget_s if deadline is None else min(start + self.budget_s, deadline)
+        delay = 0.05
+        while True:
+            try:
+                return fn()
+            except _UNAVAILABLE_ERRORS as exc:
+                now = self.clock()
+                if now + delay > limit:
+                    raise ServiceUnavailableError(
+                        f"{self.what}: Redis unreachable for {now - start:.1f} s ({exc}). Fix: "
+                        "start redis-server or check GAITPREF_BROKER_URL / "
+                        "GAITPREF_RESULT_BACKEND_URL and the password"
+                    ) from exc
+                self.sleep(delay)
+                delay = min(2.0, delay * 2)
+
+
+def _redis(url: str, settings: WorkerSettings) -> redis.Redis:
+    return redis.Redis.from_url(
+        url,
+        socket_timeout=5.0,
+        socket_connect_timeout=2.0,
+        **settings.redis_client_kwargs(url),
+    )
+
+
+class BatchHandle:
+    """A submitted batch of gait solves. Create with :func:`submit_batch`."""
+
+    def __init__(
+        self,
+        *,
+        app: Celery,
+        settings: WorkerSettings,
+        requests: Sequence[GaitRequest],
+        task_ids: Sequence[str | None],
+        done: dict[int, GaitOutcome],
+        on_progress: ProgressCallback | None,
+        backend_client: redis.Redis,
+        broker_client: redis.Redis,
+        broker_run_id: str | None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.app = app
+        self.settings = settings
+        self.requests = list(requests)
+        self.task_ids = list(task_ids)
+        self._done: dict[int, GaitOutcome] = {}
+        self._reported: set[int] = set()
+        self._on_progress = on_progress
+        self._backend_client = backend_client
+        self._broker_client = broker_client
+        self._run_id = broker_run_id
+        self._clock = clock
+        self._sleep = sleep
+        self._backoff = _Backoff(
+            budget_s=settings.connect_timeout_s, what="gait batch", clock=clock, sleep=sleep
+        )
+        self._cancelled = False
+        self._last_broker_check = clock()
+        self._outage = False
+        #: Times pending tasks were published again after a broker restart.
+        self.resubmissions = 0
+        for outcome in done.values():
+            self._complete(outcome)
+
+    # ---- state -------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.requests)
+
+    @property
+    def n_done(self) -> int:
+        return len(self._done)
+
+    @property
+    def pending(self) -> list[int]:
+        """Indices of the gaits not finished yet."""
+        return [i for i in range(len(self.requests)) if i not in self._done]
+
+    def _complete(self, outcome: GaitOutcome) -> None:
+        self._done[outcome.index] = outcome
+
+    def _report_new(self) -> list[GaitOutcome]:
+        new = [self._done[i] for i in sorted(self._done) if i not in self._reported]
+        for outcome in new:
+            self._reported.add(outcome.index)
+            if self._on_progress is not None:
+                self._on_progress(outcome, len(self._reported), len(self.requests))
+        return new
+
+    # ---- polling -----------------------------------------------------------------------------
+    def _outcome_from_meta(self, index: int, meta: dict[str, Any]) -> GaitOutcome | None:
+        status = meta.get("status")
+        if status in _PENDING_STATES:
+            return None
+        action = tuple(self.requests[index].action)
+        tid = self.task_ids[index]
+        if status == "SUCCESS":
+            result = GaitResult.model_validate(meta["result"])
+            return GaitOutcome(index, action, tid, result)
+        exc = meta.get("result")
+        err = f"{type(exc).__name__}: {exc}" if isinstance(exc, BaseException) else str(exc)
+        return GaitOutcome(
+            index, action, tid, None, error=f"{status}: {err}",
+            exception=exc if isinstance(exc, BaseException) else None,
+        )
+
+    def poll(self, *, deadline: float | None = None) -> list[GaitOutcome]:
+        """Check once for finished gaits; return (and report) the newly finished ones."""
+        pending = [i for i in self.pending if self.task_ids[i] is not None]
+        if pending and not self._cancelled:
+            backend = self.app.backend
+            keys = [backend.get_key_for_task(self.task_ids[i]) for i in pending]
+            try:
+                raws = self._backend_client.mget(keys)
+            except _UNAVAILABLE_ERRORS:
+                self._outage = True
+                raws = self._backoff(lambda: self._backend_client.mget(keys), deadline=deadline)
+            for i, raw in zip(pending, raws, strict=True):
+                if raw is None:
+                    continue
+                outcome = self._outcome_from_meta(i, backend.decode_result(raw))
+                if outcome is not None:
+                    self._complete(outcome)
+            self._maybe_resubmit(deadline=deadline)
+        return self._report_new()
+
+    def _maybe_resubmit(self, *, deadline: float | None) -> None:
+        now = self._clock()
+        if not self._outage and now - self._last_broker_check < 1.0:
+            return
+        self._last_broker_check = now
+        run_id = self._backoff(lambda: _run_id(self._broker_client), deadline=deadline)
+        if not self._outage and run_id == self._run_id:
+            return
+        self._outage = False
+        restarted = run_id != self._run_id
+        self._run_id = run_id
+        if not restarted:
+            return
+        pending = [i for i in self.pending if self.task_ids[i] is not None]
+        if not pending:
+            return
+        task = self.app.tasks[SOLVE_TASK_NAME]
+        for i in pending:
+            payload = self.requests[i].model_dump(mode="json")
+            tid = self.task_ids[i]
+
+            def publish(p: dict[str, Any] = payload, t: str | None = tid) -> Any:
+                return task.apply_async(args=[p], task_id=t, retry=False)
+
+            self._backoff(publish, deadline=deadline)
+        self.resubmissions += 1
+
+    # ---- waiting -----------------------------------------------------------------------------
+    def as_completed(self, *, timeout_s: float | None = None) -> Iterator[GaitOutcome]:
+        """Yield each gait as it completes (cache hits first).
+
+        Raises:
+            BatchTimeoutError: not all gaits finished within ``timeout_s`` seconds.
+            ServiceUnavailableError: Redis stayed unreachable (``connect_timeout_s``).
+        """
+        deadline = None if timeout_s is None else self._clock() + timeout_s
+        yield from self._report_new()
+        while len(self._reported) < len(self.requests) and not self._cancelled:
+            new = self.poll(deadline=deadline)
+            yield from new
+            if len(self._reported) >= len(self.requests):
+                break
+            if deadline is not None and self._clock() >= deadline:
+                raise BatchTimeoutError(
+                    f"{len(self.pending)} of {len(self.requests)} gaits not finished after "
+                    f"{timeout_s:g} s (indices {self.pending[:10]}). Fix: start more workers "
+                    "(gaitpref worker), raise the timeout, or cancel() the batch"
+                )
+            if not new:
+                self._sleep(self.settings.poll_interval_s)
+
+    def wait(self, *, timeout_s: float | None = None) -> None:
+        """Block until every gait finished (see :meth:`as_completed` for the errors)."""
+        for _ in self.as_completed(timeout_s=timeout_s):
+            pass
+
+    def results(self, *, timeout_s: float | None = None) -> list[GaitOutcome]:
+        """Every gait, in submission order, once all finished.
+
+        Raises:
+            BatchTimeoutError: not all gaits finished within ``timeout_s`` seconds.
+            ServiceUnavailableError: Redis stayed unreachable.
+        """
+        self.wait(timeout_s=timeout_s)
+        return [self._done[i] for i in range(len(self.requests)) if i in self._done]
+
+    def cancel(self, *, terminate: bool = False) -> list[str]:
+        """Revoke the unfinished tasks of a stale batch; returns their task ids.
+
+        Args:
+            terminate: also kill a solve already running (its worker process is replaced).
+        """
+        ids = [t for i in self.pending if (t := self.task_ids[i]) is not None]
+        if ids:
+            self._backoff(lambda: self.app.control.revoke(ids, terminate=terminate))
+        self._cancelled = True
+        return ids
+
+
+def _run_id(client: redis.Redis) -> str | None:
+    info: dict[str, Any] = client.info("server")
+    rid = info.get("run_id")
+    return None if rid is None else str(rid)
+
+
+def make_requests(
+    actions: npt.ArrayLike | Sequence[Sequence[float]],
+    *,
+    options: SolverOptions,
+    space: ActionSpace,
+) -> list[GaitRequest]:
+    """Validate ``(n, 5)`` actions into requests (raises InputError naming the bad field)."""
+    arr = np.asarray(actions, dtype=float)
+    if arr.ndim == 1:
+        arr = arr.reshape(1, -1)
+    requests = []
+    for i, a in enumerate(arr):
+        checked = space.check(a, field=f"actions[{i}]")
+        requests.append(
+            GaitRequest(action=[float(v) for v in checked], options=options, request_id=str(i))
+        )
+    return requests
+
+
+def submit_batch(
+    actions: npt.ArrayLike | Sequence[Sequence[float]],
+    *,
+    options: SolverOptions | None = None,
+    app: Celery | None = None,
+    settings: WorkerSettings | None = None,
+    params: AmberParams | None = None,
+    space: ActionSpace | None = None,
+    use_cache: bool = True,
+    on_progress: ProgressCallback | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> BatchHandle:
+    """Submit ``(n, 5)`` actions (project order) for solving; return at once.
+
+    Gaits already in the cache are served from it without a task; the rest go out as one Celery
+    group to the solve queue.
+
+    Args:
+        actions: ``(n, 5)`` essential-constraint targets (see :mod:`shared.action_space`).
+        options: solver options; None = ``settings.solver_options`` (the workers' built NLP).
+        app: Celery app (None = :func:`make_app` of ``settings``).
+        settings: worker settings (None = from the environment).
+        params: robot model of the workers (keys the cache); None = the default AMBER-3M.
+        space: action space (bounds checked here; scales cache keys).
+        use_cache: look the actions up in the cache before sending tasks.
+        on_progress: called per completed gait, see :data:`ProgressCallback`.
+        clock: monotonic clock [s]; sleep: sleep function (injectable for tests).
+
+    Raises:
+        InputError: an action outside the action space (the field names index and coordinate).
+        ServiceUnavailableError: Redis unreachable for ``settings.connect_timeout_s``.
+    """
+    settings = settings or (app.gaitpref_settings if app is not None else WorkerSettings())
+    app = app or make_app(settings)
+    space = space or ActionSpace.paper_default()
+    options = options or settings.solver_options
+    requests = make_requests(actions, options=options, space=space)
+    backoff = _Backoff(
+        budget_s=settings.connect_timeout_s, what="submit_batch", clock=clock, sleep=sleep
+    )
+    backend_url = settings.resolved_result_backend_url
+    broker_url = settings.resolved_broker_url
+    backend_client = _redis(backend_url, settings)
+    broker_client = backend_client if broker_url == backend_url else _redis(broker_url, settings)
+    run_id = backoff(lambda: _run_id(broker_client))
+
+    done: dict[int, GaitOutcome] = {}
+    if use_cache and requests:
+        cache_url = settings.resolved_cache_url
+        cache_client = backend_client if cache_url == backend_url else _redis(cache_url, settings)
+        cache = GaitCache(cache_client, space=space)
+        model_id = (params or AmberParams()).model_id
+        keys = [cache.key(model_id, r.options.options_hash(), r.action) for r in requests]
+        hits = backoff(lambda: cache.get_many(keys))
+        for i, hit in enumerate(hits):
+            if hit is not None:
+                result = hit.model_copy(update={"cache_hit": True, "request_id": str(i)})
+                done[i] = GaitOutcome(i, tuple(requests[i].action), None, result)
+
+    task = app.tasks[SOLVE_TASK_NAME]
+    task_ids: list[str | None] = [None] * len(requests)
+    sigs = []
+    for i, r in enumerate(requests):
+        if i in done:
+            continue
+        tid = str(uuid.uuid4())
+        task_ids[i] = tid
+        sigs.append(task.s(r.model_dump(mode="json")).set(task_id=tid))
+    if sigs:
+        job = group(sigs)
+        backoff(lambda: job.apply_async(retry=False))
+    return BatchHandle(
+        app=app,
+        settings=settings,
+        requests=requests,
+        task_ids=task_ids,
+        done=done,
+        on_progress=on_progress,
+        backend_client=backend_client,
+        broker_client=broker_client,
+        broker_run_id=run_id,
+        clock=clock,
+        sleep=sleep,
+    )

@@ -1,0 +1,97 @@
+"""``gaitpref worker``: start a Celery optimizer worker on the solve queue.
+
+Every option also comes from the environment (``GAITPREF_*``, see
+:class:`services.optimizer_worker.settings.WorkerSettings`); the flags override it. Workers on
+other machines join the same pool by pointing at the same broker URL.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from typing import Annotated, Any
+
+import typer
+
+from services.optimizer_worker.settings import WorkerSettings
+from shared.keys import SOLVE_QUEUE
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def worker_argv(settings: WorkerSettings, *, hostname: str | None = None) -> list[str]:
+    """Arguments of ``celery worker`` for ``settings``."""
+    name = hostname or f"gaitpref-{os.getpid()}@{socket.gethostname()}"
+    return [
+        "worker",
+        "--loglevel", settings.worker_log_level,
+        "--concurrency", str(settings.concurrency),
+        "--queues", SOLVE_QUEUE,
+        "--pool", "prefork",
+        "--hostname", name,
+        "--without-gossip",
+        "--without-mingle",
+    ]
+
+
+def run(*, settings: WorkerSettings, hostname: str | None = None) -> None:
+    """Start a worker in this process (blocks until it stops).
+
+    Raises:
+        InputError: an unsafe deployed profile (see :meth:`WorkerSettings.check_safe`).
+    """
+    for var in _THREAD_VARS:  # one BLAS/OpenMP thread per solver process, inherited by the pool
+        os.environ[var] = "1"
+    from services.optimizer_worker.celery_app import make_app
+
+    app = make_app(settings)
+    app.worker_main(argv=worker_argv(settings, hostname=hostname))
+
+
+def worker(
+    concurrency: Annotated[
+        int | None,
+        typer.Option("--concurrency", "-c", min=1, help="worker processes (default: cores)"),
+    ] = None,
+    broker: Annotated[
+        str | None,
+        typer.Option("--broker", help="broker URL, redis://[:password@]host:port/db or rediss://"),
+    ] = None,
+    result_backend: Annotated[
+        str | None, typer.Option("--result-backend", help="result backend URL (default: broker)")
+    ] = None,
+    hostname: Annotated[
+        str | None, typer.Option("--hostname", "-n", help="Celery node name")
+    ] = None,
+) -> None:
+    """Start an optimizer worker: solves gaits from the queue until stopped (Ctrl-C)."""
+    overrides: dict[str, Any] = {}
+    if concurrency is not None:
+        overrides["concurrency"] = concurrency
+    if broker is not None:
+        overrides["broker_url"] = broker
+    if result_backend is not None:
+        overrides["result_backend_url"] = result_backend
+    settings = WorkerSettings(**overrides)
+    run(settings=settings, hostname=hostname)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``gaitpref worker`` to the project's CLI."""
+    app.command("worker")(worker)
+
+
+def main() -> None:
+    """``python -m services.optimizer_worker.worker_commands``: the same command, standalone."""
+    cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    register(cli)
+
+    @cli.callback()
+    def _root() -> None:
+        """gaitpref optimizer worker."""
+
+    cli()
+
+
+if __name__ == "__main__":
+    main()
