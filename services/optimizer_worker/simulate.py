@@ -646,19 +646,22 @@ def poincare_eigenvalues(
     x_star: npt.ArrayLike,
     *,
     step: float = 1e-5,
+    central: bool = True,
     nominal_step_time_s: float | None = None,
     integrator: IntegratorOptions | None = None,
 ) -> PoincareResult:
     """Eigenvalues of the numerically linearized Poincare map at a post-impact state.
 
-    Central finite differences of :func:`return_map` in the 10 pinned coordinates (see the module
-    docstring for how the constrained base coordinates are handled).
+    Finite differences of :func:`return_map` in the 10 pinned coordinates (see the module
+    docstring for how the constrained base coordinates are handled): 21 simulated steps
+    (central) or 11 (forward).
 
     Args:
         controller: the output controller.
         x_star: ``(nx,)`` post-impact state near the periodic orbit (e.g. after several
             simulated steps from the gait's x0).
         step: finite-difference step in each pinned coordinate [rad, rad/s].
+        central: central differences (error O(step^2)); False: forward (O(step), half the cost).
         nominal_step_time_s: expected step time [s].
         integrator: tolerances (keep ``rtol`` well below ``step``).
     """
@@ -674,7 +677,10 @@ def poincare_eigenvalues(
     for i in range(n):
         dz = np.zeros(n)
         dz[i] = step
-        jac[:, i] = (pmap(z_star + dz) - pmap(z_star - dz)) / (2 * step)
+        if central:
+            jac[:, i] = (pmap(z_star + dz) - pmap(z_star - dz)) / (2 * step)
+        else:
+            jac[:, i] = (pmap(z_star + dz) - p_star) / step
     eig = np.linalg.eigvals(jac)
     eig = eig[np.argsort(-np.abs(eig))]
     max_abs = float(np.abs(eig[0]))

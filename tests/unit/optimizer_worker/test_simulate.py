@@ -1,0 +1,210 @@
+"""The closed-loop hybrid simulator: constrained dynamics, output law, walking, Poincare map."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from services.optimizer_worker import bezier
+from services.optimizer_worker import simulate as sim
+from shared.errors import InputError
+from shared.robot_model import ACTUATED, NQ, NU, NV, AmberParams
+
+REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "icra2021"
+
+
+def _gait(name: str, index: int) -> dict[str, Any]:
+    path = REFERENCE / f"{name}.json"
+    if not path.exists():
+        pytest.skip(f"released gaits not found at {path} (the shared reference data)")
+    return next(g for g in json.loads(path.read_text())["visited_actions"] if g["index"] == index)
+
+
+def _controller(gait: dict[str, Any], biped: sim.PinnedBiped) -> sim.BezierController:
+    tp = gait["trajectory_params"]
+    alpha = bezier.paper_to_project_alpha(gait["bezier"]["matrix"])
+    return sim.BezierController(biped, alpha, tp["PHIP0"], tp["PHIPF"], epsilon=15.0)
+
+
+@pytest.fixture(scope="module")
+def biped() -> sim.PinnedBiped:
+    return sim.PinnedBiped(AmberParams())
+
+
+@pytest.fixture(scope="module")
+def a_star(biped: sim.PinnedBiped) -> tuple[dict[str, Any], sim.BezierController]:
+    gait = _gait("amber_p", 19)
+    return gait, _controller(gait, biped)
+
+
+def _random_stance_state(biped: sim.PinnedBiped, rng: np.random.Generator) -> np.ndarray:
+    z = np.concatenate(
+        [rng.uniform(-0.3, 0.3, 1), rng.uniform(-0.6, 0.3, 4), rng.normal(scale=1.0, size=5)]
+    )
+    z[[2, 4]] = rng.uniform(0.05, 1.2, 2)  # knees
+    return biped.complete_state(z)
+
+
+def test_constrained_dynamics_match_pinocchio_forward_dynamics(biped: sim.PinnedBiped) -> None:
+    rng = np.random.default_rng(0)
+    ref = biped.model.createData()
+    for _ in range(50):
+        x = _random_stance_state(biped, rng)
+        q, v = x[:NQ], x[NQ:]
+        u = rng.normal(scale=20.0, size=NU)
+        a, lam = biped.forward_dynamics(q, v, u)
+        terms = biped.terms(q, v)
+        tau = biped.selection @ u
+        a_ref = pin.forwardDynamics(biped.model, ref, q, v, tau, terms.jac, terms.jdot_v, 0.0)
+        np.testing.assert_allclose(a, a_ref, atol=1e-9)
+        np.testing.assert_allclose(lam, ref.lambda_c, atol=1e-8)
+        # the stance toe does not accelerate; the equations of motion hold
+        np.testing.assert_allclose(terms.jac @ a + terms.jdot_v, 0.0, atol=1e-10)
+        np.testing.assert_allclose(terms.mass @ a + terms.bias, tau + terms.jac.T @ lam, atol=1e-9)
+
+
+def test_baumgarte_term_enters_the_constraint(biped: sim.PinnedBiped) -> None:
+    stab = sim.PinnedBiped(biped.params, baumgarte_gains=(400.0, 40.0))
+    x = _random_stance_state(biped, np.random.default_rng(1))
+    q, v = x[:NQ].copy(), x[NQ:].copy()
+    q[0] += 1e-3  # toe displaced by 1 mm from the anchor
+    v[0] += 1e-2
+    terms = stab.terms(q, v)
+    a, _ = stab.forward_dynamics(q, v, np.zeros(NU))
+    err = terms.stance_pos - np.zeros(2)
+    np.testing.assert_allclose(
+        terms.jac @ a + terms.jdot_v, -400.0 * err - 40.0 * (terms.jac @ v), atol=1e-9
+    )
+
+
+def test_complete_state_is_consistent(biped: sim.PinnedBiped) -> None:
+    rng = np.random.default_rng(2)
+    x = _random_stance_state(biped, rng)
+    terms = biped.terms(x[:NQ], x[NQ:])
+    np.testing.assert_allclose(terms.stance_pos, 0.0, atol=1e-14)
+    np.testing.assert_allclose(terms.jac @ x[NQ:], 0.0, atol=1e-13)
+    np.testing.assert_allclose(biped.complete_state(sim.pinned_coordinates(x)), x, atol=1e-14)
+    moved = x.copy()
+    moved[0] += 0.3
+    moved[1] += 0.01
+    projected = biped.project_state(moved)
+    np.testing.assert_allclose(biped.terms(projected[:NQ], projected[NQ:]).stance_pos,
+                               [0.3, 0.0], atol=1e-14)  # fmt: skip
+
+
+def test_output_law_holds_in_closed_loop(
+    biped: sim.PinnedBiped, a_star: tuple[dict[str, Any], sim.BezierController]
+) -> None:
+    """ydd (by finite differences of ydot along the closed-loop flow) = -2 eps yd - eps^2 y."""
+    _, ctrl = a_star
+    rng = np.random.default_rng(3)
+    h = 1e-6
+    for _ in range(10):
+        x = _random_stance_state(biped, rng)
+        q, v = x[:NQ], x[NQ:]
+        u, a, _ = ctrl.closed_loop(q, v)
+        np.testing.assert_allclose(ctrl.control(q, v), u, atol=0)
+        y, dy, _, _ = ctrl.outputs(q, v)
+        dy_plus = ctrl.outputs(q + h * v, v + h * a)[1]
+        dy_minus = ctrl.outputs(q - h * v, v - h * a)[1]
+        ddy = (dy_plus - dy_minus) / (2 * h)
+        scale = 1.0 + float(np.abs(ddy).max())
+        np.testing.assert_allclose(ddy, -30.0 * dy - 225.0 * y, rtol=0, atol=1e-5 * scale)
+
+
+def test_outputs_vanish_on_the_released_orbit(
+    a_star: tuple[dict[str, Any], sim.BezierController],
+) -> None:
+    gait, ctrl = a_star
+    x0 = np.asarray(gait["x0"])
+    y, dy, tau, dtau = ctrl.outputs(x0[:NQ], x0[NQ:])
+    assert abs(tau) < 1e-3 and dtau > 0
+    assert np.abs(y).max() < 2e-4
+    assert np.abs(dy).max() < 0.05
+
+
+def test_a_star_walks_ten_steps_and_is_stable(
+    a_star: tuple[dict[str, Any], sim.BezierController],
+) -> None:
+    gait, ctrl = a_star
+    t_paper = gait["trajectory_params"]["T_v1"]
+    walk = sim.simulate_walk(ctrl, gait["x0"], n_steps=10, nominal_step_time_s=t_paper)
+    assert not walk.fell and walk.n_completed == 10
+    first = walk.steps[0]
+    assert first.step_time_s == pytest.approx(t_paper, rel=0.01)
+    velocity, _, _, _, step_length = gait["action"]
+    assert first.step_length_m == pytest.approx(step_length, rel=0.03)
+    assert first.velocity_mps == pytest.approx(velocity, rel=0.03)
+    for step in walk.steps:
+        assert step.min_normal_force_n > 50.0
+        assert step.max_friction_ratio < 0.6
+        assert step.max_abs_torque_nm < 100.0
+        assert step.impulse_ns is not None and step.impulse_ns[1] > 0
+        assert step.released_toe_velocity_mps is not None
+        assert step.released_toe_velocity_mps[1] > 0
+    # it converges: successive post-impact states approach each other
+    xs = [s.x_plus for s in walk.steps if s.x_plus is not None]
+    assert np.abs(xs[-1] - xs[-2]).max() < 0.1 * np.abs(xs[1] - xs[0]).max()
+    pc = sim.poincare_eigenvalues(ctrl, xs[-1], nominal_step_time_s=t_paper)
+    assert pc.stable
+    assert 0.6 < pc.max_abs_eigenvalue < 0.85
+    assert np.abs(pc.eigenvalues[1]) < 0.01  # the output modes contract like exp(-eps T)
+    assert pc.fixed_point_error < 1e-3
+
+
+def test_poincare_does_not_depend_on_the_difference_step(
+    a_star: tuple[dict[str, Any], sim.BezierController],
+) -> None:
+    gait, ctrl = a_star
+    x_star = ctrl.biped.project_state(np.asarray(gait["x0"]))
+    coarse = sim.poincare_eigenvalues(ctrl, x_star, step=1e-4, central=False)
+    fine = sim.poincare_eigenvalues(ctrl, x_star, step=1e-6, central=False)
+    assert coarse.max_abs_eigenvalue == pytest.approx(fine.max_abs_eigenvalue, abs=2e-3)
+    assert 0.6 < fine.max_abs_eigenvalue < 0.85
+    # one zero eigenvalue: the map is constant along the flow (perturbations off the guard)
+    assert np.abs(fine.eigenvalues[-1]) < 1e-3
+
+
+def test_a_standing_start_falls_and_says_why(
+    a_star: tuple[dict[str, Any], sim.BezierController],
+) -> None:
+    gait, ctrl = a_star
+    x0 = np.asarray(gait["x0"]).copy()
+    x0[NQ:] = 0.0  # no forward velocity: the robot cannot complete the step
+    walk = sim.simulate_walk(ctrl, x0, n_steps=3, nominal_step_time_s=0.75)
+    assert walk.fell
+    assert walk.fall_reason is not None and walk.steps[-1].fell
+    assert len(walk.steps) == 1
+
+
+def test_closure_error_flags_the_released_gait_that_does_not_close() -> None:
+    params = AmberParams()
+    for index, closes in ((19, True), (3, False)):
+        gait = _gait("amber_p", index)
+        alpha = bezier.paper_to_project_alpha(gait["bezier"]["matrix"])
+        err = sim.closure_error(
+            alpha, gait["trajectory_params"]["PHIPF"], np.asarray(gait["x0"]), params
+        )
+        assert (err < 5e-3) == closes, (index, err)
+
+
+def test_bad_inputs_raise_input_errors(biped: sim.PinnedBiped) -> None:
+    with pytest.raises(InputError, match="alpha"):
+        sim.BezierController(biped, np.zeros((4, 5)), 0.0, 1.0)
+    with pytest.raises(InputError, match="theta_minus"):
+        sim.BezierController(biped, np.zeros((4, 6)), 0.2, 0.2)
+    ctrl = sim.BezierController(biped, np.zeros((4, 6)), -0.2, 0.2)
+    with pytest.raises(InputError, match="n_steps"):
+        sim.simulate_walk(ctrl, np.zeros(14), n_steps=0)
+    with pytest.raises(InputError, match="x_start"):
+        sim.simulate_step(ctrl, np.zeros(7))
+
+
+def test_actuated_selection_matches_q_order(biped: sim.PinnedBiped) -> None:
+    assert [int(np.argmax(biped.selection[:, i])) for i in range(NU)] == list(ACTUATED)
+    assert biped.selection.shape == (NV, NU)
