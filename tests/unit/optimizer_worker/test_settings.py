@@ -5,7 +5,7 @@ from __future__ import annotations
 import ssl
 
 import pytest
-from pydantic import ValidationError
+from pydantic import SecretStr, ValidationError
 
 from services.optimizer_worker.celery_app import SOLVE_TASK_NAME, celery_config
 from services.optimizer_worker.settings import WorkerSettings
@@ -58,11 +58,11 @@ def test_deployed_profile_refuses_a_passwordless_redis() -> None:
 
 def test_password_is_injected_into_urls_without_one() -> None:
     s = WorkerSettings(
-        profile="deployed", broker_url="redis://redis:6379/0", redis_password="p@ss/word"
+        profile="deployed", broker_url="redis://redis:6379/0", redis_password=SecretStr("p@ss/word")
     )
     s.check_safe()
     assert s.resolved_broker_url == "redis://:p%40ss%2Fword@redis:6379/0"
-    kept = WorkerSettings(broker_url="redis://:other@redis:6379/0", redis_password="x")
+    kept = WorkerSettings(broker_url="redis://:other@redis:6379/0", redis_password=SecretStr("x"))
     assert kept.resolved_broker_url == "redis://:other@redis:6379/0"
 
 
