@@ -8,3 +8,70 @@ CACHE_PREFIX = "gaitpref:gait"
 
 # ---- zenoh (robot bridge, preferences) ------------------------------------------------------
 ZENOH_PREFIX = "gaitpref"
+
+# ---- zenoh: robot bridge (services/robot_bridge, schemas in shared/schemas/bridge.py) -------
+# Two hops share one prefix per robot: the learner talks to the bridge on the top-level leaves,
+# the bridge talks to the robot-side controller (real or simulated) on the ``robot/`` leaves.
+ROBOTS_PREFIX = f"{ZENOH_PREFIX}/robots"
+
+#: learner -> bridge: a ``GaitCommand`` (JSON), reliable, congestion control BLOCK.
+GAIT_LEAF = "gait"
+#: learner -> bridge: a ``TrialControl`` (JSON: start / stop / estop), reliable, BLOCK.
+CONTROL_LEAF = "control"
+#: bridge -> learner: ``TrialState`` updates (JSON), reliable, BLOCK.
+TRIAL_STATE_LEAF = "trial/state"
+#: bridge -> learner: one ``TrialSummary`` (JSON) per finished trial, reliable, BLOCK.
+TRIAL_SUMMARY_LEAF = "trial/summary"
+#: bridge or controller -> anyone: ``ErrorReport`` (JSON) for every rejected message, BLOCK.
+ERRORS_LEAF = "errors"
+#: bridge -> controller: the accepted ``GaitCommand``, reliable, BLOCK.
+ROBOT_GAIT_LEAF = "robot/gait"
+#: bridge -> controller: ``TrialControl``, reliable, BLOCK, express, real-time priority.
+ROBOT_CONTROL_LEAF = "robot/control"
+#: controller -> anyone: binary ``TelemetryBatch`` frames (shared/schemas/bridge.py), DROP.
+ROBOT_TELEMETRY_LEAF = "robot/telemetry"
+#: controller -> bridge: ``RobotStatus`` (JSON) on every trial transition, reliable, BLOCK.
+ROBOT_STATUS_LEAF = "robot/status"
+#: controller queryable: replies with ``RobotInfo`` (JSON: robot id, model id, rate).
+ROBOT_INFO_LEAF = "robot/info"
+#: liveliness tokens: ``alive/robot`` (controller) and ``alive/bridge`` (bridge).
+ALIVE_ROBOT_LEAF = "alive/robot"
+ALIVE_BRIDGE_LEAF = "alive/bridge"
+
+ROBOT_LEAVES = (
+    GAIT_LEAF,
+    CONTROL_LEAF,
+    TRIAL_STATE_LEAF,
+    TRIAL_SUMMARY_LEAF,
+    ERRORS_LEAF,
+    ROBOT_GAIT_LEAF,
+    ROBOT_CONTROL_LEAF,
+    ROBOT_TELEMETRY_LEAF,
+    ROBOT_STATUS_LEAF,
+    ROBOT_INFO_LEAF,
+    ALIVE_ROBOT_LEAF,
+    ALIVE_BRIDGE_LEAF,
+)
+
+
+def robot_key(robot_id: str, leaf: str) -> str:
+    """Key expression ``gaitpref/robots/<robot_id>/<leaf>`` of one robot.
+
+    Args:
+        robot_id: one key-expression chunk: no ``/``, ``*``, ``$``, ``?``, ``#`` or spaces.
+        leaf: one of :data:`ROBOT_LEAVES`.
+
+    Raises:
+        InputError: if ``robot_id`` is not a single plain chunk or ``leaf`` is unknown.
+    """
+    from shared.errors import InputError
+
+    if not robot_id or any(ch in robot_id for ch in "/*$?# "):
+        raise InputError(
+            "robot_id",
+            f"{robot_id!r} is not a single key-expression chunk",
+            "use letters, digits, '-' or '_' (e.g. 'amber3m-sim')",
+        )
+    if leaf not in ROBOT_LEAVES:
+        raise InputError("leaf", f"{leaf!r} is unknown", f"use one of {ROBOT_LEAVES}")
+    return f"{ROBOTS_PREFIX}/{robot_id}/{leaf}"

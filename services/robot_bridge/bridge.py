@@ -1,0 +1,395 @@
+"""The robot bridge: relays the learner's gaits and trial control to the robot-side controller,
+tracks each trial, computes its summary from the telemetry and enforces the safety rules.
+
+Safety:
+
+* a gait for a model id other than the robot's is refused (``trial/state`` ``refused`` with the
+  reason, and an ``errors`` report); the robot's model id comes from the settings or from the
+  robot itself (``robot/info``, ``robot/status``);
+* ``estop`` on ``control`` is relayed at once (real-time priority, express) whatever the state;
+* a watchdog aborts a running trial (emergency stop to the robot, summary with outcome
+  ``watchdog``) when telemetry stops for longer than ``watchdog_timeout_s``, when the first frame
+  does not come within ``start_timeout_s`` or when the robot's liveliness token disappears;
+* a malformed message on any key is rejected with a logged reason and an ``errors`` report; no
+  handler lets an exception escape.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from services.robot_bridge.settings import BridgeSettings
+from services.robot_bridge.summary import TelemetryLog, summarize
+from services.robot_bridge.transport import (
+    describe_error,
+    error_report,
+    parse_json,
+    reliable_publisher,
+)
+from shared import keys
+from shared.errors import InputError
+from shared.robot_model import AmberParams, build_pinocchio_model
+from shared.schemas.bridge import (
+    GaitCommand,
+    RobotInfo,
+    RobotStatus,
+    TrialControl,
+    TrialOutcome,
+    TrialState,
+    TrialStateName,
+    TrialSummary,
+    decode_telemetry,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger("gaitpref.bridge")
+
+_END_STATES: dict[str, TrialOutcome] = {
+    "completed": "completed",
+    "fell": "fell",
+    "stopped": "stopped",
+    "estopped": "estopped",
+}
+
+
+@dataclass
+class Trial:
+    """A trial the bridge knows about."""
+
+    command: GaitCommand
+    state: TrialStateName = "accepted"
+    #: The robot confirmed it loaded the gait (``robot/status`` ``loaded``).
+    loaded: bool = False
+    started_at: float | None = None
+    last_frame_at: float | None = None
+    log: TelemetryLog = field(init=False)
+    summary: TrialSummary | None = None
+
+    def __post_init__(self) -> None:
+        self.log = TelemetryLog(trial_id=self.command.trial_id)
+
+
+class Bridge:
+    """The bridge on a zenoh session.
+
+    Args:
+        session: an open zenoh session (owned by the caller).
+        settings: robot id, endpoints, watchdog.
+        params: the robot model parameters used to compute summaries.
+        clock: monotonic clock [s] (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        settings: BridgeSettings,
+        *,
+        params: AmberParams | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.session = session
+        self.settings = settings
+        self.params = params or AmberParams()
+        self.model = build_pinocchio_model(self.params)
+        self.clock = clock
+        self.robot_id = settings.robot_id
+        self.key = {leaf: keys.robot_key(self.robot_id, leaf) for leaf in keys.ROBOT_LEAVES}
+        self.robot_model_id: str | None = settings.robot_model_id
+        self.robot_alive = False
+        self.trial: Trial | None = None
+        self.finished: list[TrialSummary] = []
+        self.rejected = 0
+        self._lock = threading.RLock()
+        self._closed = threading.Event()
+        self._entities: list[Any] = []
+        self._watchdog: threading.Thread | None = None
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def start(self) -> Bridge:
+        s, k = self.session, self.key
+        self._pub_robot_gait = reliable_publisher(s, k[keys.ROBOT_GAIT_LEAF])
+        self._pub_robot_ctl = reliable_publisher(s, k[keys.ROBOT_CONTROL_LEAF], urgent=True)
+        self._pub_state = reliable_publisher(s, k[keys.TRIAL_STATE_LEAF])
+        self._pub_summary = reliable_publisher(s, k[keys.TRIAL_SUMMARY_LEAF])
+        self._pub_err = reliable_publisher(s, k[keys.ERRORS_LEAF])
+        self._entities += [
+            self._pub_robot_gait, self._pub_robot_ctl, self._pub_state, self._pub_summary,
+            self._pub_err,
+        ]
+        handlers = {
+            keys.GAIT_LEAF: self._on_gait,
+            keys.CONTROL_LEAF: self._on_control,
+            keys.ROBOT_TELEMETRY_LEAF: self._on_telemetry,
+            keys.ROBOT_STATUS_LEAF: self._on_status,
+        }
+        for leaf, fn in handlers.items():
+            self._entities.append(s.declare_subscriber(k[leaf], self._guard(leaf, fn)))
+        self._entities.append(
+            s.liveliness().declare_subscriber(
+                k[keys.ALIVE_ROBOT_LEAF], self._guard(keys.ALIVE_ROBOT_LEAF, self._on_alive),
+                history=True,
+            )
+        )
+        self._entities.append(s.liveliness().declare_token(k[keys.ALIVE_BRIDGE_LEAF]))
+        self._watchdog = threading.Thread(target=self._watch, name="bridge-watchdog", daemon=True)
+        self._watchdog.start()
+        if self.robot_model_id is None:
+            threading.Thread(target=self.query_robot_info, name="bridge-info", daemon=True).start()
+        log.info("bridge for robot %s up", self.robot_id)
+        return self
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=2.0)
+        for ent in reversed(self._entities):
+            ent.undeclare()
+        self._entities.clear()
+
+    def __enter__(self) -> Bridge:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def query_robot_info(self) -> RobotInfo | None:
+        """Ask the robot for its :class:`RobotInfo` (``robot/info``); remember its model id."""
+        try:
+            replies = self.session.get(
+                self.key[keys.ROBOT_INFO_LEAF], timeout=self.settings.info_timeout_s
+            )
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                info = parse_json(RobotInfo, reply.ok.payload.to_bytes())
+                with self._lock:
+                    if self.settings.robot_model_id is None:
+                        self.robot_model_id = info.model_id
+                return info
+        except Exception as exc:  # the info query is best effort: status messages also work
+            if not self._closed.is_set():
+                log.warning("robot/info query failed: %s", describe_error(exc))
+        return None
+
+    # ---- helpers ---------------------------------------------------------------------------
+    def _guard(self, leaf: str, fn: Callable[[zenoh.Sample], None]) -> Callable[[Any], None]:
+        """Wrap a handler: any failure becomes a logged, published rejection, never a crash."""
+
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                fn(sample)
+            except Exception as exc:  # the bridge must outlive any payload
+                self._reject(str(sample.key_expr), describe_error(exc), _payload(sample))
+
+        return handler
+
+    def _reject(
+        self, key: str, reason: str, payload: bytes = b"", trial_id: str | None = None
+    ) -> None:
+        self.rejected += 1
+        log.warning("rejected message on %s: %s", key, reason)
+        report = error_report(
+            robot_id=self.robot_id, source="bridge", key_expr=key, reason=reason,
+            payload=payload, trial_id=trial_id,
+        )
+        self._pub_err.put(report.model_dump_json())
+
+    def _state(self, trial_id: str, state: TrialStateName, reason: str = "") -> None:
+        msg = TrialState(robot_id=self.robot_id, trial_id=trial_id, state=state, reason=reason)
+        self._pub_state.put(msg.model_dump_json())
+
+    # ---- learner side ----------------------------------------------------------------------
+    def _on_gait(self, sample: zenoh.Sample) -> None:
+        payload = _payload(sample)
+        key = str(sample.key_expr)
+        try:
+            cmd = parse_json(GaitCommand, payload)
+        except ValueError as exc:
+            self._reject(key, describe_error(exc), payload)
+            return
+        with self._lock:
+            refusal = self._refusal(cmd)
+            if refusal:
+                self._reject(key, refusal, payload, cmd.trial_id)
+                self._state(cmd.trial_id, "refused", refusal)
+                return
+            self.trial = Trial(command=cmd)
+        # "accepted" is published when the robot confirms it loaded the gait
+        self._pub_robot_gait.put(payload)
+
+    def _refusal(self, cmd: GaitCommand) -> str:
+        if self.robot_model_id is None:
+            return (
+                "the robot's model id is unknown (no robot/info reply or status yet): start the "
+                "robot, or set robot_model_id in the bridge settings"
+            )
+        if cmd.model_id != self.robot_model_id:
+            return (
+                f"gait model id {cmd.model_id!r} differs from the robot's {self.robot_model_id!r}:"
+                " solve the gait for this robot's model"
+            )
+        if self.trial is not None and self.trial.state == "running":
+            return f"trial {self.trial.command.trial_id!r} is running: stop it first"
+        return ""
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        payload = _payload(sample)
+        key = str(sample.key_expr)
+        try:
+            ctl = parse_json(TrialControl, payload)
+        except ValueError as exc:
+            self._reject(key, describe_error(exc), payload)
+            return
+        if ctl.command == "estop":
+            self._pub_robot_ctl.put(payload)  # first, before any bookkeeping
+            log.warning("emergency stop: %s", ctl.reason or "(no reason given)")
+            return
+        with self._lock:
+            trial = self.trial
+            known = trial is not None and ctl.trial_id in (None, trial.command.trial_id)
+            if trial is None or not known:
+                self._reject(
+                    key, f"unknown trial {ctl.trial_id!r}: send its gait first", payload,
+                    ctl.trial_id,
+                )
+                return
+            if ctl.command == "start":
+                if trial.state != "accepted" or not trial.loaded or trial.started_at is not None:
+                    self._reject(
+                        key, f"trial {trial.command.trial_id!r} is not startable (state "
+                        f"{trial.state}, loaded {trial.loaded})", payload, ctl.trial_id,
+                    )
+                    return
+                trial.started_at = self.clock()
+        self._pub_robot_ctl.put(payload)
+
+    # ---- robot side ------------------------------------------------------------------------
+    def _on_telemetry(self, sample: zenoh.Sample) -> None:
+        payload = _payload(sample)
+        try:
+            batch = decode_telemetry(payload)
+        except InputError as exc:
+            self._reject(str(sample.key_expr), str(exc), payload)
+            return
+        with self._lock:
+            trial = self.trial
+            if trial is None or trial.command.trial_id != batch.trial_id:
+                return  # telemetry of a trial this bridge did not start: listeners only
+            if trial.state in ("finished", "aborted"):
+                return
+            trial.log.add(batch)
+            trial.last_frame_at = self.clock()
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        payload = _payload(sample)
+        try:
+            status = parse_json(RobotStatus, payload)
+        except ValueError as exc:
+            self._reject(str(sample.key_expr), describe_error(exc), payload)
+            return
+        with self._lock:
+            if self.settings.robot_model_id is None:
+                self.robot_model_id = status.model_id
+            trial = self.trial
+            if trial is None or status.trial_id != trial.command.trial_id:
+                return
+            if status.state == "loaded" and not trial.loaded:
+                trial.loaded = True
+                self._state(trial.command.trial_id, "accepted")
+            elif status.state == "running" and trial.state == "accepted":
+                trial.state = "running"
+                if trial.started_at is None:
+                    trial.started_at = self.clock()
+                self._state(trial.command.trial_id, "running")
+            elif status.state in _END_STATES and trial.state in ("accepted", "running"):
+                self._finish(trial, _END_STATES[status.state], status.reason)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        import zenoh
+
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            self.robot_alive = alive
+            trial = self.trial
+            if not alive and trial is not None and trial.state == "running":
+                self._abort(trial, "robot liveliness token lost (controller gone)")
+        if alive and self.robot_model_id is None:
+            threading.Thread(target=self.query_robot_info, daemon=True).start()
+
+    # ---- trial end -------------------------------------------------------------------------
+    def _finish(self, trial: Trial, outcome: TrialOutcome, reason: str) -> None:
+        """Compute, store and publish the summary (called with the lock held)."""
+        trial.state = "aborted" if outcome == "watchdog" else "finished"
+        summary = summarize(
+            trial.log, trial.command, robot_id=self.robot_id, outcome=outcome, reason=reason,
+            params=self.params, model=self.model,
+        )
+        trial.summary = summary
+        self.finished.append(summary)
+        self._pub_summary.put(summary.model_dump_json())
+        self._state(trial.command.trial_id, trial.state, reason)
+
+    def _abort(self, trial: Trial, reason: str) -> None:
+        ctl = TrialControl(trial_id=trial.command.trial_id, command="estop", reason=reason)
+        self._pub_robot_ctl.put(ctl.model_dump_json())
+        log.error("trial %s aborted: %s", trial.command.trial_id, reason)
+        self._finish(trial, "watchdog", reason)
+
+    def _watch(self) -> None:
+        period = self.settings.watchdog_period_s
+        while not self._closed.wait(period):
+            with self._lock:
+                trial = self.trial
+                if trial is None or trial.started_at is None:
+                    continue
+                if trial.state not in ("accepted", "running"):
+                    continue
+                now = self.clock()
+                if trial.last_frame_at is None:
+                    if now - trial.started_at > self.settings.start_timeout_s:
+                        self._abort(
+                            trial, f"no telemetry within {self.settings.start_timeout_s} s of start"
+                        )
+                elif now - trial.last_frame_at > self.settings.watchdog_timeout_s:
+                    self._abort(
+                        trial,
+                        f"telemetry stopped for {now - trial.last_frame_at:.3f} s "
+                        f"(> {self.settings.watchdog_timeout_s} s)",
+                    )
+
+
+def _payload(sample: Any) -> bytes:
+    try:
+        return bytes(sample.payload.to_bytes())
+    except Exception:  # a sample without a readable payload is itself malformed
+        return b""
+
+
+def run(*, settings: BridgeSettings, stop: threading.Event | None = None) -> None:
+    """Open a session and run the bridge until ``stop`` is set (or Ctrl-C)."""
+    from services.robot_bridge.transport import open_session
+
+    stop = stop or threading.Event()
+    with open_session(settings.zenoh) as session, Bridge(session, settings):
+        try:
+            while not stop.wait(0.2):
+                pass
+        except KeyboardInterrupt:
+            pass
+
+
+def main() -> None:
+    """``python -m services.robot_bridge.bridge``: settings from the environment."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    run(settings=BridgeSettings())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,156 @@
+"""The learner's side of the bridge protocol: send gaits and trial control, wait for summaries.
+
+A thin, blocking client over a zenoh session; it records every ``trial/state``,
+``trial/summary`` and ``errors`` message of its robot so callers (the learner, tests, the
+benchmark) can wait for them.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from services.robot_bridge.transport import reliable_publisher
+from shared import keys
+from shared.errors import ServiceUnavailableError
+from shared.schemas.bridge import (
+    ErrorReport,
+    GaitCommand,
+    TrialControl,
+    TrialState,
+    TrialSummary,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+T = TypeVar("T")
+
+
+class RobotClient:
+    """Learner-side client of one robot's bridge.
+
+    Args:
+        session: an open zenoh session (owned by the caller).
+        robot_id: the robot to talk to.
+    """
+
+    def __init__(self, session: zenoh.Session, robot_id: str) -> None:
+        self.session = session
+        self.robot_id = robot_id
+        self.key = {leaf: keys.robot_key(robot_id, leaf) for leaf in keys.ROBOT_LEAVES}
+        self.states: list[TrialState] = []
+        self.summaries: list[TrialSummary] = []
+        self.errors: list[ErrorReport] = []
+        self._cond = threading.Condition()
+        self._entities: list[Any] = []
+
+    def start(self) -> RobotClient:
+        s, k = self.session, self.key
+        self._pub_gait = reliable_publisher(s, k[keys.GAIT_LEAF])
+        self._pub_ctl = reliable_publisher(s, k[keys.CONTROL_LEAF], urgent=True)
+        self._entities += [self._pub_gait, self._pub_ctl]
+        for leaf, model, store in (
+            (keys.TRIAL_STATE_LEAF, TrialState, self.states),
+            (keys.TRIAL_SUMMARY_LEAF, TrialSummary, self.summaries),
+            (keys.ERRORS_LEAF, ErrorReport, self.errors),
+        ):
+            self._entities.append(s.declare_subscriber(k[leaf], self._store(model, store)))
+        return self
+
+    def close(self) -> None:
+        for ent in reversed(self._entities):
+            ent.undeclare()
+        self._entities.clear()
+
+    def __enter__(self) -> RobotClient:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _store(self, model: Any, store: list[Any]) -> Callable[[Any], None]:
+        def handler(sample: Any) -> None:
+            try:
+                msg = model.model_validate_json(sample.payload.to_bytes())
+            except ValueError:
+                return
+            with self._cond:
+                store.append(msg)
+                self._cond.notify_all()
+
+        return handler
+
+    # ---- sending ---------------------------------------------------------------------------
+    def send_gait(self, command: GaitCommand) -> None:
+        """Publish a gait (stamped with the send time)."""
+        cmd = command.model_copy(update={"sent_at_unix_s": time.time()})
+        self._pub_gait.put(cmd.model_dump_json())
+
+    def control(self, command: str, trial_id: str | None = None, reason: str = "") -> None:
+        """Publish ``start``, ``stop`` or ``estop``."""
+        msg = TrialControl(
+            trial_id=trial_id, command=command,  # type: ignore[arg-type]
+            reason=reason, sent_at_unix_s=time.time(),
+        )
+        self._pub_ctl.put(msg.model_dump_json())
+
+    def put_raw(self, leaf: str, payload: bytes) -> None:
+        """Publish raw bytes on one of the robot's keys (for protocol tests)."""
+        self.session.put(self.key[leaf], payload)
+
+    # ---- waiting ---------------------------------------------------------------------------
+    def wait_for(self, predicate: Callable[[], T | None], timeout_s: float) -> T:
+        """Block until ``predicate()`` returns something other than None.
+
+        Raises:
+            ServiceUnavailableError: if it does not within ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                got = predicate()
+                if got is not None:
+                    return got
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ServiceUnavailableError(
+                        f"robot {self.robot_id}: no answer within {timeout_s} s. Fix: check that "
+                        "the bridge and the robot are running and share an endpoint"
+                    )
+                self._cond.wait(left)
+
+    def wait_state(self, trial_id: str, state: str, timeout_s: float = 10.0) -> TrialState:
+        return self.wait_for(
+            lambda: next(
+                (s for s in self.states if s.trial_id == trial_id and s.state == state), None
+            ),
+            timeout_s,
+        )
+
+    def wait_summary(self, trial_id: str, timeout_s: float = 60.0) -> TrialSummary:
+        return self.wait_for(
+            lambda: next((s for s in self.summaries if s.trial_id == trial_id), None), timeout_s
+        )
+
+    def run_trial(
+        self, command: GaitCommand, *, timeout_s: float = 120.0
+    ) -> TrialSummary | TrialState:
+        """Send the gait, start it once accepted and wait for its summary.
+
+        Returns:
+            The summary, or the ``refused`` :class:`TrialState` if the bridge refused the gait.
+        """
+        tid = command.trial_id
+        self.send_gait(command)
+        ends = ("accepted", "refused")
+        verdict = self.wait_for(
+            lambda: next((s for s in self.states if s.trial_id == tid and s.state in ends), None),
+            10.0,
+        )
+        if verdict.state == "refused":
+            return verdict
+        self.control("start", tid)
+        return self.wait_summary(tid, timeout_s)

@@ -1,0 +1,549 @@
+"""Numerical core of the simulated AMBER-3M controller: hybrid dynamics at a fixed control rate.
+
+No I/O: :class:`AmberSim` takes a :class:`~shared.schemas.bridge.GaitCommand`, advances one
+control period per :meth:`AmberSim.step` and returns the frame that a robot would stream.
+
+Plant (Pinocchio numerics, ``crba``/``nle``/frame Jacobians):
+
+* Stance phase: ``M a + h = B u + J_c^T lambda + tau_ext`` with the stance toe held on the ground
+  (Baumgarte-stabilized, ``J_c a + dJ_c v = -k_d (J_c v - v_belt) - k_p (p - p_c)``). On a
+  treadmill the contact point moves with the belt. With ``spring_feet`` the vertical contact is a
+  spring-damper (AMBER3M-SF's compliant feet), which the controller and the optimizer do not
+  model. Contact forces outside the friction cone or a lifting stance toe are a fall.
+* Impact: rigid plastic impact of the swing toe when it reaches the ground (``z <= 0`` moving
+  down, ``tau >= touchdown_min_tau``); ``[M, -J^T; J, 0][v+; Lambda] = [M v-; v_belt]``
+  (Westervelt et al. 2007, Sec. 3.4.2), then the legs swap roles.
+
+Controller (as on hardware, zero-order hold at the control rate): the Bezier virtual constraints
+``y = q_act - y_d(tau(q))`` (paper Sec. II-A) of the gait, evaluated in the frame where the stance
+leg is the right leg; either exact input-output linearization on the *nominal* model (rigid
+contact, no push, no belt acceleration) with ``y'' = -2 eps y' - eps^2 y``, or joint PD plus the
+model feed-forward. Torques are clipped to the torque limit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.optimizer_worker import bezier
+from shared.errors import InputError
+from shared.robot_model import (
+    ACTUATED,
+    BASE_PITCH,
+    BASE_X,
+    BASE_Z,
+    LEFT_HIP,
+    LEFT_KNEE,
+    LEFT_TOE,
+    NQ,
+    NV,
+    RIGHT_HIP,
+    RIGHT_KNEE,
+    RIGHT_TOE,
+    AmberParams,
+    build_pinocchio_model,
+)
+from shared.schemas.bridge import EVENT_END, EVENT_FALL, EVENT_STEP, GaitCommand
+
+FloatArray = npt.NDArray[np.float64]
+
+RIGHT, LEFT = 0, 1
+
+
+class SimOptions(BaseModel):
+    """Knobs of the simulated robot (everything the optimizer does not know about)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    control_rate_hz: Annotated[float, Field(gt=0, le=20000)] = 1000.0
+    #: Physics sub-steps per control period (semi-implicit Euler, torque held).
+    substeps: Annotated[int, Field(ge=1, le=50)] = 1
+    #: Compliant feet (AMBER3M-SF): vertical spring-damper at the stance toe.
+    spring_feet: bool = False
+    foot_stiffness_npm: Annotated[float, Field(gt=0)] = 1.0e5
+    foot_damping_nspm: Annotated[float, Field(ge=0)] = 2.0e3
+    #: Height of the stance toe above ground at which a spring foot counts as lifted off [m].
+    spring_liftoff_m: Annotated[float, Field(gt=0)] = 0.005
+    #: Friction coefficient of the ground; None = the model's ``friction_coefficient``.
+    friction_coefficient: Annotated[float, Field(gt=0)] | None = None
+    #: A stance force outside the friction cone this long in a row is a slip (a fall) [s].
+    slip_time_s: Annotated[float, Field(gt=0)] = 0.005
+    baumgarte_omega_radps: Annotated[float, Field(gt=0)] = 40.0
+    #: Treadmill belt acceleration limit when its speed is changed [m/s^2].
+    treadmill_accel_mps2: Annotated[float, Field(gt=0)] = 2.0
+    touchdown_min_tau: Annotated[float, Field(ge=0, le=1)] = 0.5
+    #: A step longer than this multiple of the gait's step time is a fall (stumbled/stalled).
+    max_step_time_factor: Annotated[float, Field(gt=1)] = 2.5
+    min_hip_height_m: Annotated[float, Field(gt=0)] = 0.45
+    max_pitch_rad: Annotated[float, Field(gt=0)] = 1.0
+    #: Swing-toe penetration (before touchdown is allowed) counted as a scuff fall [m].
+    max_scuff_depth_m: Annotated[float, Field(gt=0)] = 0.02
+
+
+@dataclass
+class SimState:
+    """Mutable state of one simulated trial."""
+
+    q: FloatArray
+    v: FloatArray
+    stance: int = RIGHT
+    t_s: float = 0.0
+    step_start_s: float = 0.0
+    steps: int = 0
+    #: Stance-toe contact point on the ground ``[x, z]`` [m].
+    contact_xz: FloatArray = field(default_factory=lambda: np.zeros(2))
+    belt_mps: float = 0.0
+    fallen: bool = False
+    fall_reason: str = ""
+    #: Time the stance force has been outside the friction cone, without a break [s].
+    slip_s: float = 0.0
+    frames: int = 0
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One control period's telemetry: the state at the end of the period."""
+
+    t_s: float
+    q: FloatArray
+    v: FloatArray
+    u_nm: FloatArray
+    tau: float
+    belt_mps: float
+    push_n: float
+    stance: int
+    events: int
+
+
+@dataclass
+class _Gait:
+    alpha: FloatArray
+    theta_plus: float
+    theta_minus: float
+    step_time_s: float
+    mode: Literal["io_linearization", "pd"]
+    epsilon: float
+    kp: float
+    kd: float
+    feedforward: bool
+    n_steps: int | None
+    duration_s: float | None
+    pushes: list[tuple[float, float, float]]
+    belt: list[tuple[float, float]]
+    poly: tuple[FloatArray, FloatArray, FloatArray]
+
+
+@dataclass(frozen=True)
+class _Kin:
+    M: FloatArray
+    h: FloatArray
+    p: FloatArray
+    J: FloatArray
+    drift: FloatArray
+    p_swing: FloatArray
+    J_swing: FloatArray
+
+
+def bezier_power_coefficients(alpha: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Monomial coefficients of ``y_d``, ``y_d'`` and ``y_d''`` (each ``(4, 6)``, ``tau^0..5``).
+
+    Built from :mod:`services.optimizer_worker.bezier` by interpolation at 6 nodes (exact for
+    degree-5 polynomials), so a control step costs one power vector and three mat-vecs.
+    """
+    nodes = np.linspace(0.0, 1.0, bezier.DEGREE + 1)
+    V = np.vander(nodes, bezier.DEGREE + 1, increasing=True)
+    out = []
+    for basis in (bezier.bernstein, bezier.bernstein_d1, bezier.bernstein_d2):
+        vals = np.array([alpha @ np.array(basis(float(t))) for t in nodes])  # (6, 4)
+        out.append(np.linalg.solve(V, vals).T)
+    return out[0], out[1], out[2]
+
+
+def _stance_maps(c: FloatArray) -> dict[int, tuple[list[int], FloatArray]]:
+    """Per stance leg: q indices of the output rows (LH, LK, RH, RK in gait frame), phase row."""
+    c_left = np.zeros(NQ)
+    c_left[BASE_PITCH] = c[BASE_PITCH]
+    c_left[LEFT_HIP] = c[RIGHT_HIP]
+    c_left[LEFT_KNEE] = c[RIGHT_KNEE]
+    return {
+        RIGHT: ([LEFT_HIP, LEFT_KNEE, RIGHT_HIP, RIGHT_KNEE], c.copy()),
+        LEFT: ([RIGHT_HIP, RIGHT_KNEE, LEFT_HIP, LEFT_KNEE], c_left),
+    }
+
+
+class AmberSim:
+    """The simulated AMBER-3M: plant plus on-board Bezier output controller.
+
+    Args:
+        params: the robot's physical parameters (the nominal model the controller uses too).
+        options: simulation knobs, including unmodelled compliance.
+    """
+
+    def __init__(self, params: AmberParams | None = None, *, options: SimOptions | None = None):
+        import pinocchio as pin
+
+        self._pin = pin
+        self.params = params or AmberParams()
+        self.options = options or SimOptions()
+        self.model = build_pinocchio_model(self.params)
+        self.data = self.model.createData()
+        self.toe_ids = {
+            RIGHT: self.model.getFrameId(RIGHT_TOE),
+            LEFT: self.model.getFrameId(LEFT_TOE),
+        }
+        self.dt_s = 1.0 / self.options.control_rate_hz
+        self.mu = self.options.friction_coefficient or self.params.friction_coefficient
+        self.u_max = self.params.torque_limit_nm
+        self._maps = _stance_maps(self.params.phase_coefficients())
+        self._B = np.zeros((NV, 4))
+        for j, joint in enumerate(ACTUATED):
+            self._B[joint, j] = 1.0
+        self._zeros = np.zeros(NV)
+        self._pow = np.arange(bezier.DEGREE + 1, dtype=float)
+        self._S: dict[int, FloatArray] = {}
+        for leg, (rows, _) in self._maps.items():
+            S = np.zeros((4, NV))
+            S[np.arange(4), rows] = 1.0
+            self._S[leg] = S
+        self._gait: _Gait | None = None
+        self.state: SimState | None = None
+
+    @property
+    def model_id(self) -> str:
+        return self.params.model_id
+
+    # ---- trial set-up ----------------------------------------------------------------------
+    def load(self, command: GaitCommand) -> SimState:
+        """Load a gait and put the robot at its ``x0`` (right stance, toe at the origin).
+
+        Raises:
+            InputError: if the gait's model id is not this robot's.
+        """
+        if command.model_id != self.model_id:
+            raise InputError(
+                "gait.model_id",
+                f"{command.model_id!r} is not this robot's model {self.model_id!r}",
+                "solve the gait for this robot's model (see robot/info)",
+            )
+        g = command.gains
+        self._gait = _Gait(
+            alpha=command.alpha_array,
+            theta_plus=command.theta_plus,
+            theta_minus=command.theta_minus,
+            step_time_s=command.step_time_s,
+            mode=g.mode,
+            epsilon=g.epsilon,
+            kp=g.kp_nm_per_rad,
+            kd=g.kd_nms_per_rad,
+            feedforward=g.feedforward,
+            n_steps=command.n_steps,
+            duration_s=command.duration_s,
+            pushes=[
+                (p.start_s, p.start_s + p.duration_s, p.force_n)
+                for p in command.perturbations
+                if p.kind == "push"
+            ],
+            belt=sorted(
+                (p.start_s, p.speed_mps) for p in command.perturbations if p.kind == "treadmill"
+            ),
+            poly=bezier_power_coefficients(command.alpha_array),
+        )
+        x0 = np.asarray(command.x0, dtype=float)
+        q0, v0 = x0[:NQ].copy(), x0[NQ:].copy()
+        if self.options.spring_feet:
+            # start on the statically compressed spring (the whole weight on the stance foot)
+            weight_n = self.params.total_mass_kg * self.params.gravity_mps2
+            q0[BASE_Z] -= weight_n / self.options.foot_stiffness_npm
+        pin = self._pin
+        pin.forwardKinematics(self.model, self.data, q0)
+        pin.updateFramePlacements(self.model, self.data)
+        toe = self.data.oMf[self.toe_ids[RIGHT]].translation
+        self.state = SimState(q=q0, v=v0, contact_xz=np.array([toe[0], 0.0]))
+        return self.state
+
+    # ---- numerics --------------------------------------------------------------------------
+    def _kinematics(self, q: FloatArray, v: FloatArray, stance: int) -> _Kin:
+        """Mass matrix, bias forces and both toes' kinematics at ``(q, v)``."""
+        pin, model, data = self._pin, self.model, self.data
+        pin.computeAllTerms(model, data, q, v)
+        pin.updateFramePlacements(model, data)
+        lwa = pin.LOCAL_WORLD_ALIGNED
+        fid = self.toe_ids[stance]
+        sid = self.toe_ids[1 - stance]
+        J = pin.getFrameJacobian(model, data, fid, lwa)[[0, 2], :]
+        Js = pin.getFrameJacobian(model, data, sid, lwa)[[0, 2], :]
+        p = data.oMf[fid].translation[[0, 2]]
+        ps = data.oMf[sid].translation[[0, 2]]
+        M, h = data.M.copy(), data.nle.copy()
+        pin.forwardKinematics(model, data, q, v, self._zeros)
+        acc = pin.getFrameClassicalAcceleration(model, data, fid, lwa).linear
+        return _Kin(M=M, h=h, p=p, J=J, drift=acc[[0, 2]], p_swing=ps, J_swing=Js)
+
+    def phase(self, q: FloatArray, stance: int) -> float:
+        """Phase ``tau(q)`` of the loaded gait with ``stance`` in stance [-] (not clamped)."""
+        assert self._gait is not None
+        g = self._gait
+        return (float(self._maps[stance][1] @ q) - g.theta_plus) / (g.theta_minus - g.theta_plus)
+
+    def outputs(
+        self, q: FloatArray, v: FloatArray, stance: int
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float]:
+        """Virtual-constraint outputs in the gait frame.
+
+        Args:
+            q: ``(nq,)`` positions [m, rad]; v: ``(nv,)`` velocities.
+            stance: :data:`RIGHT` or :data:`LEFT`.
+
+        Returns:
+            ``y (4,)`` [rad], ``dy (4,)`` [rad/s], ``Jy (4, nv)``, ``dJy v (4,)`` [rad/s^2] and
+            the phase ``tau`` (the desired outputs hold their end values outside [0, 1]).
+        """
+        assert self._gait is not None
+        g = self._gait
+        idx, c = self._maps[stance]
+        dtheta = g.theta_minus - g.theta_plus
+        tau_raw = (float(c @ q) - g.theta_plus) / dtheta
+        tau = min(max(tau_raw, 0.0), 1.0)
+        powers = tau ** self._pow
+        yd = g.poly[0] @ powers
+        Jy = self._S[stance].copy()
+        if 0.0 < tau_raw < 1.0:
+            dtau_dq = c / dtheta
+            dtau = float(dtau_dq @ v)
+            d1 = g.poly[1] @ powers
+            Jy -= np.outer(d1, dtau_dq)
+            dJv = -(g.poly[2] @ powers) * dtau * dtau
+        else:
+            dJv = np.zeros(4)
+        return q[idx] - yd, Jy @ v, Jy, dJv, tau_raw
+
+    def _control(
+        self, y: FloatArray, dy: FloatArray, Jy: FloatArray, dJv: FloatArray,
+        a0: FloatArray, Au: FloatArray, stance: int,
+    ) -> FloatArray:
+        assert self._gait is not None
+        g = self._gait
+        A = Jy @ Au
+        if g.mode == "io_linearization":
+            rhs = -2.0 * g.epsilon * dy - g.epsilon**2 * y - Jy @ a0 - dJv
+            u = np.linalg.solve(A, rhs)
+        else:
+            u = np.zeros(4)
+            if g.feedforward:
+                u = np.linalg.solve(A, -Jy @ a0 - dJv)
+            idx = self._maps[stance][0]
+            for i, qi in enumerate(idx):
+                u[qi - 3] += -g.kp * y[i] - g.kd * dy[i]
+        return np.clip(u, -self.u_max, self.u_max)
+
+    def _push(self, t: float) -> float:
+        assert self._gait is not None
+        return float(sum(f for t0, t1, f in self._gait.pushes if t0 <= t < t1))
+
+    def _belt_target(self, t: float) -> float:
+        assert self._gait is not None
+        target = 0.0
+        for t0, speed in self._gait.belt:
+            if t >= t0:
+                target = speed
+        return target
+
+    # ---- one control period ----------------------------------------------------------------
+    def step(self) -> Frame:
+        """Advance one control period; returns the frame at its end.
+
+        A touchdown found at the start of a (sub)period is resolved first (impact map, legs
+        swap) and flags the frame :data:`EVENT_STEP`. After a fall the frame is flagged
+        :data:`EVENT_FALL` and :data:`EVENT_END` and :attr:`SimState.fallen` is set.
+        """
+        assert self._gait is not None and self.state is not None, "load() a gait first"
+        s, g, o = self.state, self._gait, self.options
+        if s.fallen:
+            raise InputError("sim.state", "the robot has fallen", "load() a new gait first")
+        events = 0
+        h_dt = self.dt_s / o.substeps
+        wb = o.baumgarte_omega_radps
+        u = np.zeros(4)
+        push = self._push(s.t_s)
+        n = NV + 2
+        for sub in range(o.substeps):
+            kin = self._kinematics(s.q, s.v, s.stance)
+            if self._touchdown(kin):
+                self._impact(kin)
+                events |= EVENT_STEP
+                if s.fallen:
+                    break
+                kin = self._kinematics(s.q, s.v, s.stance)
+            target = self._belt_target(s.t_s)
+            dv_max = o.treadmill_accel_mps2 * h_dt
+            belt_acc = min(max(target - s.belt_mps, -dv_max), dv_max) / h_dt
+            M, h, p, J = kin.M, kin.h, kin.p, kin.J
+            Jv = J @ s.v
+            # KKT of the rigid stance contact. Columns: 0 the controller's nominal drift (foot
+            # pinned, no push), 1-4 the torques, 5 what only the plant knows (push, belt,
+            # Baumgarte drift correction).
+            K = np.zeros((n, n))
+            K[:NV, :NV] = M
+            K[:NV, NV:] = -J.T
+            K[NV:, :NV] = J
+            R = np.zeros((n, 6))
+            R[:NV, 0] = -h
+            R[NV:, 0] = -kin.drift
+            R[:NV, 1:5] = self._B
+            R[BASE_X, 5] = push
+            v_err = Jv + np.array([s.belt_mps, 0.0])
+            R[NV:, 5] = -2.0 * wb * v_err - wb * wb * (p - s.contact_xz)
+            R[NV, 5] -= belt_acc
+            X = np.asarray(np.linalg.solve(K, R), dtype=np.float64)
+            if sub == 0:
+                y, dy, Jy, dJy, _ = self.outputs(s.q, s.v, s.stance)
+                u = self._control(y, dy, Jy, dJy, X[:NV, 0], X[:NV, 1:5], s.stance)
+            sol = X[:, 0] + X[:, 1:5] @ u + X[:, 5]
+            if not o.spring_feet:
+                a, lam = sol[:NV], sol[NV:]
+                if lam[1] <= 0.0:
+                    self._fall(f"stance toe lifted off (normal force {lam[1]:.1f} N)")
+                else:
+                    self._friction(abs(lam[0]), lam[1], h_dt)
+            else:
+                a = self._spring_dynamics(kin, u, push, belt_acc)
+            s.v = s.v + a * h_dt
+            s.q = s.q + s.v * h_dt
+            s.belt_mps += belt_acc * h_dt
+            s.contact_xz[0] -= s.belt_mps * h_dt
+            s.t_s += h_dt
+            if s.fallen:
+                break
+        if not s.fallen:
+            self._check_fall()
+        s.frames += 1
+        if s.fallen:
+            events |= EVENT_FALL | EVENT_END
+        elif (g.n_steps is not None and s.steps >= g.n_steps) or (
+            g.duration_s is not None and s.t_s >= g.duration_s - 1e-9
+        ):
+            events |= EVENT_END
+        return Frame(
+            t_s=s.t_s, q=s.q.copy(), v=s.v.copy(), u_nm=u, tau=self.phase(s.q, s.stance),
+            belt_mps=s.belt_mps, push_n=push, stance=s.stance, events=events,
+        )
+
+    def _spring_dynamics(
+        self, kin: _Kin, u: FloatArray, push: float, belt_acc: float
+    ) -> FloatArray:
+        """Accelerations with a spring-damper vertical foot contact and a rigid horizontal one."""
+        assert self.state is not None
+        s, o, wb = self.state, self.options, self.options.baumgarte_omega_radps
+        Jx, Jz = kin.J[0:1], kin.J[1]
+        vz = float(Jz @ s.v)
+        fz = -o.foot_stiffness_npm * kin.p[1] - o.foot_damping_nspm * vz
+        if fz < 0.0:
+            fz = 0.0
+            if kin.p[1] > o.spring_liftoff_m:
+                self._fall("spring stance foot left the ground")
+        K = np.zeros((NV + 1, NV + 1))
+        K[:NV, :NV] = kin.M
+        K[:NV, NV:] = -Jx.T
+        K[NV:, :NV] = Jx
+        tau_ext = np.zeros(NV)
+        tau_ext[BASE_X] = push
+        rhs = np.concatenate([
+            self._B @ u - kin.h + tau_ext + Jz * fz,
+            [-kin.drift[0] - 2.0 * wb * (float(Jx[0] @ s.v) + s.belt_mps)
+             - wb * wb * (kin.p[0] - s.contact_xz[0]) - belt_acc],
+        ])
+        sol = np.linalg.solve(K, rhs)
+        self._friction(abs(float(sol[NV])), fz, self.dt_s / o.substeps)
+        return np.asarray(sol[:NV])
+
+    def _friction(self, ft_n: float, fn_n: float, dt_s: float) -> None:
+        """A stance force outside the friction cone for ``slip_time_s`` in a row is a fall."""
+        assert self.state is not None
+        s = self.state
+        if ft_n <= self.mu * fn_n:
+            s.slip_s = 0.0
+            return
+        s.slip_s += dt_s
+        if s.slip_s >= self.options.slip_time_s - 1e-12:
+            ratio = ft_n / fn_n if fn_n > 0 else float("inf")
+            self._fall(f"stance foot slipped (|f_x|/f_z = {ratio:.2f} > mu = {self.mu})")
+
+    # ---- hybrid events ---------------------------------------------------------------------
+    def _touchdown(self, kin: _Kin) -> bool:
+        assert self.state is not None
+        s = self.state
+        if kin.p_swing[1] > 0.0 or float(kin.J_swing[1] @ s.v) >= 0.0:
+            return False
+        tau = self.phase(s.q, s.stance)
+        if tau < self.options.touchdown_min_tau:
+            if kin.p_swing[1] < -self.options.max_scuff_depth_m:
+                self._fall(f"swing toe hit the ground early (tau = {tau:.2f}): scuff")
+            return False
+        return True
+
+    def _impact(self, kin: _Kin) -> None:
+        """Rigid plastic impact of the swing toe; the swing leg becomes the stance leg."""
+        assert self.state is not None
+        s = self.state
+        M, J = kin.M, kin.J_swing
+        rows = 1 if self.options.spring_feet else 2  # a spring foot takes the vertical impact
+        J = J[:rows]
+        K = np.zeros((NV + rows, NV + rows))
+        K[:NV, :NV] = M
+        K[:NV, NV:] = -J.T
+        K[NV:, :NV] = J
+        rhs = np.concatenate([M @ s.v, [-s.belt_mps, 0.0][:rows]])
+        sol = np.linalg.solve(K, rhs)
+        s.v, impulse = sol[:NV], sol[NV:]
+        if rows == 2:
+            if impulse[1] <= 0.0:
+                self._fall("impact impulse pulls the toe into the ground (non-physical touchdown)")
+            elif abs(impulse[0]) > self.mu * impulse[1]:
+                self._fall(
+                    f"swing toe slipped at impact (|F_x|/F_z = {abs(impulse[0]) / impulse[1]:.2f})"
+                )
+        s.stance = 1 - s.stance
+        s.contact_xz = np.array([kin.p_swing[0], 0.0])
+        s.steps += 1
+        s.step_start_s = s.t_s
+
+    def _fall(self, reason: str) -> None:
+        assert self.state is not None
+        if not self.state.fallen:
+            self.state.fallen = True
+            self.state.fall_reason = f"t = {self.state.t_s:.3f} s: {reason}"
+
+    def _check_fall(self) -> None:
+        assert self.state is not None and self._gait is not None
+        s, o, prm = self.state, self.options, self.params
+        if not math.isfinite(float(s.q.sum() + s.v.sum())):
+            self._fall("state is not finite")
+            return
+        hip_z = s.q[BASE_Z] - prm.torso_length_m * np.cos(s.q[BASE_PITCH])
+        if hip_z < o.min_hip_height_m:
+            self._fall(f"hip height {hip_z:.3f} m below {o.min_hip_height_m} m")
+        elif abs(s.q[BASE_PITCH]) > o.max_pitch_rad:
+            self._fall(f"torso pitch {s.q[BASE_PITCH]:.2f} rad beyond {o.max_pitch_rad} rad")
+        elif s.t_s - s.step_start_s > o.max_step_time_factor * self._gait.step_time_s:
+            self._fall(
+                f"no touchdown for {s.t_s - s.step_start_s:.2f} s "
+                f"(> {o.max_step_time_factor} x step time): stalled"
+            )
+        else:
+            knees = self._knee_heights()
+            if min(knees) < 0.0:
+                self._fall("a knee touched the ground")
+
+    def _knee_heights(self) -> tuple[float, float]:
+        assert self.state is not None
+        q, p = self.state.q, self.params
+        hip = q[BASE_Z] - p.torso_length_m * np.cos(q[BASE_PITCH])
+        left = hip - p.thigh_length_m * np.cos(q[BASE_PITCH] + q[LEFT_HIP])
+        right = hip - p.thigh_length_m * np.cos(q[BASE_PITCH] + q[RIGHT_HIP])
+        return float(left), float(right)

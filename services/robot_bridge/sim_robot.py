@@ -1,0 +1,299 @@
+"""The simulated AMBER-3M robot-side controller: speaks exactly the protocol a real one does.
+
+Subscribes ``robot/gait`` and ``robot/control``, answers ``robot/info``, declares the liveliness
+token ``alive/robot``, streams binary telemetry on ``robot/telemetry`` (1 kHz frames, batched)
+and publishes a :class:`~shared.schemas.bridge.RobotStatus` on every trial transition. The
+numerics are :class:`services.robot_bridge.sim_core.AmberSim`; this module is the thin edge.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from services.robot_bridge.settings import SimRobotSettings
+from services.robot_bridge.sim_core import AmberSim, Frame
+from services.robot_bridge.transport import (
+    describe_error,
+    error_report,
+    parse_json,
+    reliable_publisher,
+    telemetry_publisher,
+)
+from shared import keys
+from shared.errors import GaitprefError
+from shared.robot_model import AmberParams
+from shared.schemas.bridge import (
+    EVENT_END,
+    GaitCommand,
+    RobotInfo,
+    RobotStateName,
+    RobotStatus,
+    TelemetryBatch,
+    TrialControl,
+    encode_telemetry,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger("gaitpref.sim_robot")
+
+
+def frames_to_batch(trial_id: str, seq0: int, frames: list[Frame]) -> TelemetryBatch:
+    """Pack consecutive frames into one :class:`TelemetryBatch`."""
+    return TelemetryBatch(
+        trial_id=trial_id,
+        seq0=seq0,
+        t_s=np.array([f.t_s for f in frames], dtype=np.float64),
+        q=np.array([f.q for f in frames], dtype=np.float64),
+        v=np.array([f.v for f in frames], dtype=np.float64),
+        u_nm=np.array([f.u_nm for f in frames], dtype=np.float32),
+        tau=np.array([f.tau for f in frames], dtype=np.float32),
+        belt_mps=np.array([f.belt_mps for f in frames], dtype=np.float32),
+        push_n=np.array([f.push_n for f in frames], dtype=np.float32),
+        stance=np.array([f.stance for f in frames], dtype=np.uint8),
+        events=np.array([f.events for f in frames], dtype=np.uint8),
+    )
+
+
+class SimRobot:
+    """The simulated robot on a zenoh session.
+
+    Args:
+        session: an open zenoh session (owned by the caller).
+        settings: robot id, pacing, batch size and simulation options.
+        params: the robot's parameters (its model id is what it reports and accepts).
+        clock: monotonic clock [s] (injectable for tests).
+        sleep: sleep function [s].
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        settings: SimRobotSettings,
+        *,
+        params: AmberParams | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.session = session
+        self.settings = settings
+        self.sim = AmberSim(params or AmberParams(), options=settings.sim)
+        self.clock = clock
+        self.sleep = sleep
+        rid = settings.robot_id
+        self.key = {leaf: keys.robot_key(rid, leaf) for leaf in keys.ROBOT_LEAVES}
+        self._lock = threading.Lock()
+        self._loaded: GaitCommand | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._estop = threading.Event()
+        self._closed = threading.Event()
+        self._entities: list[Any] = []
+        self.trials_run = 0
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def start(self) -> SimRobot:
+        s, k = self.session, self.key
+        self._pub_tel = telemetry_publisher(s, k[keys.ROBOT_TELEMETRY_LEAF])
+        self._pub_status = reliable_publisher(s, k[keys.ROBOT_STATUS_LEAF])
+        self._pub_err = reliable_publisher(s, k[keys.ERRORS_LEAF])
+        self._entities += [self._pub_tel, self._pub_status, self._pub_err]
+        self._entities.append(s.declare_subscriber(k[keys.ROBOT_GAIT_LEAF], self._on_gait))
+        self._entities.append(s.declare_subscriber(k[keys.ROBOT_CONTROL_LEAF], self._on_control))
+        self._entities.append(s.declare_queryable(k[keys.ROBOT_INFO_LEAF], self._on_info))
+        self._entities.append(s.liveliness().declare_token(k[keys.ALIVE_ROBOT_LEAF]))
+        self._status("idle")
+        log.info("sim robot %s up (model %s)", self.settings.robot_id, self.sim.model_id)
+        return self
+
+    def close(self) -> None:
+        """Stop any trial and undeclare everything (the session stays open)."""
+        self._closed.set()
+        self._estop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for ent in reversed(self._entities):
+            ent.undeclare()
+        self._entities.clear()
+
+    def __enter__(self) -> SimRobot:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def info(self) -> RobotInfo:
+        return RobotInfo(
+            robot_id=self.settings.robot_id,
+            model_id=self.sim.model_id,
+            simulated=True,
+            control_rate_hz=self.settings.sim.control_rate_hz,
+            frames_per_batch=self.settings.frames_per_batch,
+            spring_feet=self.settings.sim.spring_feet,
+        )
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ---- handlers (thin) -------------------------------------------------------------------
+    def _reject(self, key: str, reason: str, payload: bytes, trial_id: str | None = None) -> None:
+        log.warning("rejected message on %s: %s", key, reason)
+        report = error_report(
+            robot_id=self.settings.robot_id, source="robot", key_expr=key, reason=reason,
+            payload=payload, trial_id=trial_id,
+        )
+        self._pub_err.put(report.model_dump_json())
+
+    def _on_gait(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        key = str(sample.key_expr)
+        try:
+            cmd = parse_json(GaitCommand, payload)
+        except ValueError as exc:
+            self._reject(key, describe_error(exc), payload)
+            return
+        if cmd.model_id != self.sim.model_id:
+            self._reject(
+                key, f"gait for model {cmd.model_id!r}, this robot is {self.sim.model_id!r}",
+                payload, cmd.trial_id,
+            )
+            return
+        with self._lock:
+            if self.running:
+                self._reject(key, "a trial is running: stop it first", payload, cmd.trial_id)
+                return
+            self._loaded = cmd
+        self._status("loaded", trial_id=cmd.trial_id)
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        key = str(sample.key_expr)
+        try:
+            ctl = parse_json(TrialControl, payload)
+        except ValueError as exc:
+            self._reject(key, describe_error(exc), payload)
+            return
+        if ctl.command == "estop":
+            self._estop.set()  # acted on at the next control period, whatever the trial id
+            if not self.running:
+                self._status("estopped", reason=ctl.reason or "emergency stop while idle")
+                self._estop.clear()
+            return
+        if ctl.command == "stop":
+            self._stop.set()
+            return
+        with self._lock:
+            cmd = self._loaded
+            if self.running:
+                self._reject(key, "a trial is already running", payload, ctl.trial_id)
+                return
+            if cmd is None or (ctl.trial_id is not None and ctl.trial_id != cmd.trial_id):
+                self._reject(
+                    key, f"no gait loaded for trial {ctl.trial_id!r}: send robot/gait first",
+                    payload, ctl.trial_id,
+                )
+                return
+            self._stop.clear()
+            self._estop.clear()
+            self._loaded = None
+            self._thread = threading.Thread(
+                target=self._run_trial, args=(cmd,), name=f"sim-trial-{cmd.trial_id}",
+                daemon=True,
+            )
+            self._thread.start()
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        query.reply(self.key[keys.ROBOT_INFO_LEAF], self.info().model_dump_json())
+
+    def _status(
+        self, state: RobotStateName, *, trial_id: str | None = None, reason: str = "",
+        t_s: float = 0.0, steps: int = 0, frames: int = 0,
+    ) -> None:
+        msg = RobotStatus(
+            robot_id=self.settings.robot_id, model_id=self.sim.model_id, trial_id=trial_id,
+            state=state, reason=reason, t_s=t_s, steps=steps, frames_sent=frames,
+        )
+        self._pub_status.put(msg.model_dump_json())
+
+    # ---- the control loop ------------------------------------------------------------------
+    def _run_trial(self, cmd: GaitCommand) -> None:
+        tid = cmd.trial_id
+        try:
+            self.sim.load(cmd)
+        except GaitprefError as exc:
+            self._status("idle", trial_id=tid, reason=str(exc))
+            return
+        self.trials_run += 1
+        self._status("running", trial_id=tid)
+        rtf = self.settings.real_time_factor
+        per_batch = self.settings.frames_per_batch
+        batch: list[Frame] = []
+        seq0 = 0
+        t_wall0 = self.clock()
+        state: RobotStateName = "completed"
+        reason = ""
+        sim_state = self.sim.state
+        assert sim_state is not None
+        while True:
+            if self._estop.is_set():
+                state, reason = "estopped", "emergency stop"
+                break
+            frame = self.sim.step()
+            batch.append(frame)
+            end = bool(frame.events & EVENT_END)
+            if len(batch) >= per_batch or end:
+                self._pub_tel.put(encode_telemetry(frames_to_batch(tid, seq0, batch)))
+                seq0 += len(batch)
+                batch = []
+                if rtf > 0:
+                    ahead = frame.t_s / rtf - (self.clock() - t_wall0)
+                    if ahead > 0:
+                        self.sleep(ahead)
+            if end:
+                if sim_state.fallen:
+                    state, reason = "fell", sim_state.fall_reason
+                break
+            if self._stop.is_set():
+                state, reason = "stopped", "stop requested"
+                break
+        if batch and state != "estopped":
+            self._pub_tel.put(encode_telemetry(frames_to_batch(tid, seq0, batch)))
+            seq0 += len(batch)
+        # an emergency stop zeroes the torques at once; the frames already sent stay valid
+        self._status(
+            state, trial_id=tid, reason=reason, t_s=sim_state.t_s, steps=sim_state.steps,
+            frames=seq0,
+        )
+        if not self._closed.is_set():
+            self._estop.clear()
+
+
+def run(*, settings: SimRobotSettings, stop: threading.Event | None = None) -> None:
+    """Open a session, serve as the simulated robot until ``stop`` is set (or Ctrl-C)."""
+    from services.robot_bridge.transport import open_session
+
+    stop = stop or threading.Event()
+    with open_session(settings.zenoh) as session, SimRobot(session, settings):
+        try:
+            while not stop.wait(0.2):
+                pass
+        except KeyboardInterrupt:
+            pass
+
+
+def main() -> None:
+    """``python -m services.robot_bridge.sim_robot``: settings from the environment."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    run(settings=SimRobotSettings())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+"""zenoh plumbing shared by the bridge and the simulated robot: config, QoS, payload parsing."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+from services.robot_bridge.settings import ZenohSettings
+from shared.schemas.bridge import ErrorReport
+
+if TYPE_CHECKING:
+    import zenoh
+
+M = TypeVar("M", bound=BaseModel)
+
+log = logging.getLogger("gaitpref.robot_bridge")
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """A :class:`zenoh.Config` with explicit endpoints and multicast scouting as configured."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(settings.mode))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    cfg.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    cfg.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    return cfg
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a zenoh session (close it, or use it in ``with``)."""
+    import zenoh
+
+    return zenoh.open(zenoh_config(settings))
+
+
+def reliable_publisher(session: zenoh.Session, key: str, *, urgent: bool = False) -> Any:
+    """Publisher for commands and state: reliable, congestion control BLOCK (never dropped).
+
+    ``urgent`` (trial control, emergency stop) adds real-time priority and express (no batching).
+    """
+    import zenoh
+
+    return session.declare_publisher(
+        key,
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.REAL_TIME if urgent else zenoh.Priority.DATA,
+        express=urgent,
+    )
+
+
+def telemetry_publisher(session: zenoh.Session, key: str) -> Any:
+    """Publisher for telemetry: congestion control DROP, so a slow listener never stalls the
+    robot (a dropped batch shows up as a sequence gap at the listener)."""
+    import zenoh
+
+    return session.declare_publisher(
+        key,
+        encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
+        congestion_control=zenoh.CongestionControl.DROP,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.DATA_HIGH,
+    )
+
+
+def parse_json(model: type[M], payload: bytes) -> M:
+    """Validate a JSON payload against a schema (raises ``ValidationError`` or ``ValueError``)."""
+    return model.model_validate_json(payload)
+
+
+def describe_error(exc: Exception) -> str:
+    """One-line reason of a rejected payload."""
+    if isinstance(exc, ValidationError):
+        parts = []
+        for err in exc.errors()[:5]:
+            loc = ".".join(str(x) for x in err.get("loc", ())) or "<payload>"
+            parts.append(f"{loc}: {err.get('msg', '')}")
+        more = f" (+{exc.error_count() - 5} more)" if exc.error_count() > 5 else ""
+        return "; ".join(parts) + more
+    return f"{type(exc).__name__}: {exc}"
+
+
+def error_report(
+    *, robot_id: str, source: str, key_expr: str, reason: str, payload: bytes = b"",
+    trial_id: str | None = None,
+) -> ErrorReport:
+    """The :class:`ErrorReport` of a rejected message."""
+    return ErrorReport(
+        robot_id=robot_id,
+        source=source,  # type: ignore[arg-type]
+        key_expr=key_expr,
+        reason=reason,
+        trial_id=trial_id,
+        payload_excerpt=repr(payload[:200]),
+        t_unix_s=time.time(),
+    )

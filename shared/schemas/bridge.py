@@ -1,0 +1,424 @@
+"""Wire schemas of the robot bridge: every zenoh payload between learner, bridge and controller.
+
+Key expressions are in :mod:`shared.keys` (``gaitpref/robots/<robot_id>/<leaf>``). Every JSON
+payload carries ``schema_name`` and ``schema_version``; the JSON schemas are printed by
+``python -m services.robot_bridge.schema_dump``.
+
+Conventions are those of :mod:`shared.schemas.gait`: ``x = [q; v]`` (14) in
+:data:`shared.robot_model.JOINT_NAMES` order, the right leg in stance at ``x0``, ``alpha``
+``(4, 6)`` with rows = actuated joints in q order (left hip, left knee, right hip, right knee)
+and phase ``tau = (c q - theta_plus) / (theta_minus - theta_plus)``.
+
+Telemetry is binary (JSON of 1000 frames/s with 14-state floats is ~0.5 MB/s of text and costs
+more CPU to encode than the robot's control loop). One ``robot/telemetry`` message is a batch of
+``n`` consecutive 1 kHz frames, all little-endian, in this order::
+
+    header  struct "<4sHHQIH" (22 bytes)
+            magic      4s   b"GPTM"
+            version    u16  1
+            frame_size u16  150 (bytes per frame, a consistency check)
+            seq0       u64  index of the first frame in the trial (0, 1, ... without gaps)
+            n          u32  frames in this batch (>= 1)
+            id_len     u16  length of the UTF-8 trial id that follows
+    trial_id  id_len bytes, UTF-8
+    t_s       f64[n]      controller time since trial start [s]
+    q         f64[n, 7]   joint positions, row-major [m, rad]
+    v         f64[n, 7]   joint velocities [m/s, rad/s]
+    u_nm      f32[n, 4]   actuated joint torques, q order [N m]
+    tau       f32[n]      phase variable of the gait [-]
+    belt_mps  f32[n]      treadmill belt speed (ground moves by -belt along x) [m/s]
+    push_n    f32[n]      external horizontal push on the torso [N]
+    stance    u8[n]       0 = right leg in stance, 1 = left leg
+    events    u8[n]       bit flags: 1 = STEP (impact at the end of this frame: the frame holds
+                          the post-impact state), 2 = FALL, 4 = END (last frame of the trial)
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Annotated, Literal
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from shared.errors import InputError
+
+if TYPE_CHECKING:
+    from shared.schemas.gait import GaitResult
+
+BRIDGE_SCHEMA_VERSION = 1
+
+Vector14 = Annotated[list[float], Field(min_length=14, max_length=14)]
+TrialId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:\-]+$")]
+
+
+class ControllerGains(BaseModel):
+    """Gains of the robot-side Bezier output controller.
+
+    ``io_linearization``: exact input-output linearization with ``y'' = -2 eps y' - eps^2 y``
+    (paper Sec. II-A, the optimizer's ``epsilon``). ``pd``: joint-space PD on the outputs plus,
+    if ``feedforward``, the model torque of the desired output acceleration (as on hardware).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mode: Literal["io_linearization", "pd"] = "io_linearization"
+    epsilon: Annotated[float, Field(gt=0, le=200)] = 15.0
+    kp_nm_per_rad: Annotated[float, Field(ge=0)] = 400.0
+    kd_nms_per_rad: Annotated[float, Field(ge=0)] = 4.0
+    feedforward: bool = True
+
+
+class Perturbation(BaseModel):
+    """One scheduled perturbation of a trial.
+
+    ``push``: a horizontal force ``force_n`` on the torso from ``start_s`` for ``duration_s``.
+    ``treadmill``: the belt speed becomes ``speed_mps`` at ``start_s`` (and stays).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: Literal["push", "treadmill"]
+    start_s: Annotated[float, Field(ge=0)]
+    duration_s: Annotated[float, Field(ge=0)] = 0.1
+    force_n: float = 0.0
+    speed_mps: float = 0.0
+
+
+class GaitCommand(BaseModel):
+    """learner -> bridge -> controller: one gait to run as one trial."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.gait_command"] = "gaitpref.gait_command"
+    schema_version: Literal[1] = 1
+    trial_id: TrialId
+    model_id: str = Field(min_length=1)
+    alpha: Annotated[list[list[float]], Field(min_length=4, max_length=4)]
+    step_time_s: Annotated[float, Field(gt=0, le=5)]
+    theta_plus: float
+    theta_minus: float
+    x0: Vector14
+    gains: ControllerGains = Field(default_factory=ControllerGains)
+    #: End the trial after this many steps or this long, whichever comes first (at least one).
+    n_steps: Annotated[int, Field(ge=1, le=100000)] | None = None
+    duration_s: Annotated[float, Field(gt=0, le=3600)] | None = None
+    perturbations: list[Perturbation] = Field(default_factory=list)
+    #: The action that produced the gait (project order) and the cache id, for the record.
+    action: Annotated[list[float], Field(min_length=5, max_length=5)] | None = None
+    gait_id: str | None = None
+    #: Sender's wall clock (``time.time()``) when the command was published [s]; for latency.
+    sent_at_unix_s: float | None = None
+
+    @field_validator("alpha")
+    @classmethod
+    def _alpha_shape(cls, v: list[list[float]]) -> list[list[float]]:
+        if any(len(row) != 6 for row in v):
+            raise ValueError("alpha must be 4 rows of 6 Bezier coefficients (alpha_0..alpha_5)")
+        if not np.all(np.isfinite(np.asarray(v, dtype=float))):
+            raise ValueError("alpha must be finite")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> GaitCommand:
+        if self.n_steps is None and self.duration_s is None:
+            raise ValueError("set n_steps or duration_s (or both): a trial must end")
+        if abs(self.theta_minus - self.theta_plus) < 1e-6:
+            raise ValueError("theta_minus must differ from theta_plus (the phase range is empty)")
+        if not np.all(np.isfinite(np.asarray(self.x0, dtype=float))):
+            raise ValueError("x0 must be finite")
+        return self
+
+    @property
+    def alpha_array(self) -> npt.NDArray[np.float64]:
+        """``(4, 6)`` Bezier coefficients [rad]."""
+        return np.asarray(self.alpha, dtype=float)
+
+    @classmethod
+    def from_gait_result(
+        cls,
+        result: GaitResult,
+        *,
+        trial_id: str,
+        n_steps: int | None = None,
+        duration_s: float | None = None,
+        gains: ControllerGains | None = None,
+        perturbations: list[Perturbation] | None = None,
+        gait_id: str | None = None,
+    ) -> GaitCommand:
+        """Build the command that runs a solved gait.
+
+        Raises:
+            InputError: if the solve did not succeed (a failed solve is not a gait to run).
+        """
+        if not result.success:
+            raise InputError(
+                "result.success",
+                f"the solve failed ({result.status}: {result.message})",
+                "run only gaits with success=True, or re-solve the action",
+            )
+        return cls(
+            trial_id=trial_id,
+            model_id=result.model_id,
+            alpha=result.alpha,
+            step_time_s=result.step_time_s,
+            theta_plus=result.theta_plus,
+            theta_minus=result.theta_minus,
+            x0=result.x0,
+            gains=gains or ControllerGains(epsilon=15.0),
+            n_steps=n_steps,
+            duration_s=duration_s,
+            perturbations=perturbations or [],
+            action=result.action,
+            gait_id=gait_id,
+        )
+
+
+class TrialControl(BaseModel):
+    """learner -> bridge -> controller: start, stop (finish gracefully) or emergency-stop."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.trial_control"] = "gaitpref.trial_control"
+    schema_version: Literal[1] = 1
+    trial_id: TrialId | None = None
+    command: Literal["start", "stop", "estop"]
+    reason: str = ""
+    sent_at_unix_s: float | None = None
+
+
+TrialStateName = Literal["accepted", "refused", "running", "finished", "aborted"]
+
+
+class TrialState(BaseModel):
+    """bridge -> learner: a transition of a trial (``refused`` and ``aborted`` carry a reason)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.trial_state"] = "gaitpref.trial_state"
+    schema_version: Literal[1] = 1
+    robot_id: str
+    trial_id: str
+    state: TrialStateName
+    reason: str = ""
+
+
+RobotStateName = Literal["idle", "loaded", "running", "completed", "fell", "stopped", "estopped"]
+
+
+class RobotStatus(BaseModel):
+    """controller -> bridge: the controller's state on every transition of a trial."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.robot_status"] = "gaitpref.robot_status"
+    schema_version: Literal[1] = 1
+    robot_id: str
+    model_id: str
+    trial_id: str | None = None
+    state: RobotStateName
+    reason: str = ""
+    t_s: float = 0.0
+    steps: int = 0
+    frames_sent: int = 0
+
+
+class RobotInfo(BaseModel):
+    """controller queryable ``robot/info``: who the robot is and what it runs."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.robot_info"] = "gaitpref.robot_info"
+    schema_version: Literal[1] = 1
+    robot_id: str
+    model_id: str
+    simulated: bool
+    control_rate_hz: float
+    telemetry_encoding: Literal["gaitpref.telemetry/1"] = "gaitpref.telemetry/1"
+    frames_per_batch: int
+    spring_feet: bool = False
+
+
+TrialOutcome = Literal["completed", "fell", "stopped", "estopped", "watchdog"]
+
+
+class TrialSummary(BaseModel):
+    """bridge -> learner: one finished trial, computed by the bridge from the telemetry."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.trial_summary"] = "gaitpref.trial_summary"
+    schema_version: Literal[1] = 1
+    robot_id: str
+    model_id: str
+    trial_id: str
+    outcome: TrialOutcome
+    reason: str = ""
+    #: Walked = ran to its end (steps or duration) without falling and without an abort.
+    walked: bool
+    fell: bool
+    steps_taken: int
+    duration_s: float
+    #: Torso forward velocity relative to the walking surface (the belt), impacts included [m/s].
+    mean_forward_velocity_mps: float
+    #: Mechanical cost of transport ``sum |u . dq| dt / (m g d)`` over the trial [-]; None if
+    #: the robot did not move forward.
+    mcot: float | None
+    #: RMS over frames and outputs of ``y = q_act - y_d(tau)`` [rad].
+    tracking_error_rms_rad: float
+    #: Largest downward swing-toe speed just before an impact [m/s] (positive number).
+    peak_impact_velocity_mps: float
+    #: None if the trial had no perturbation; else whether it ended without falling.
+    perturbations_survived: bool | None = None
+    frames_received: int
+    frames_lost: int
+
+
+class ErrorReport(BaseModel):
+    """bridge or controller -> anyone: a message it rejected or an action it refused."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.error"] = "gaitpref.error"
+    schema_version: Literal[1] = 1
+    robot_id: str
+    source: Literal["bridge", "robot"]
+    key_expr: str
+    reason: str
+    trial_id: str | None = None
+    #: The first bytes of the offending payload (repr), for the log.
+    payload_excerpt: str = ""
+    t_unix_s: float
+
+
+JSON_SCHEMAS: tuple[type[BaseModel], ...] = (
+    GaitCommand,
+    TrialControl,
+    TrialState,
+    RobotStatus,
+    RobotInfo,
+    TrialSummary,
+    ErrorReport,
+)
+
+# ---- telemetry (binary) -----------------------------------------------------------------------
+
+TELEMETRY_MAGIC = b"GPTM"
+TELEMETRY_VERSION = 1
+_HEADER = struct.Struct("<4sHHQIH")
+#: Bytes per frame: t 8 + q 56 + v 56 + u 16 + tau 4 + belt 4 + push 4 + stance 1 + events 1.
+FRAME_SIZE = 8 + 56 + 56 + 16 + 4 + 4 + 4 + 1 + 1
+
+EVENT_STEP = 1
+EVENT_FALL = 2
+EVENT_END = 4
+
+
+@dataclass(frozen=True)
+class TelemetryBatch:
+    """``n`` consecutive telemetry frames of one trial (see the module docstring for layout).
+
+    Attributes:
+        trial_id: the trial the frames belong to.
+        seq0: index of the first frame in the trial.
+        t_s: ``(n,)`` controller time [s].
+        q: ``(n, 7)`` joint positions [m, rad].
+        v: ``(n, 7)`` joint velocities [m/s, rad/s].
+        u_nm: ``(n, 4)`` actuated joint torques [N m].
+        tau: ``(n,)`` phase [-].
+        belt_mps: ``(n,)`` treadmill belt speed [m/s].
+        push_n: ``(n,)`` external push force [N].
+        stance: ``(n,)`` 0 = right, 1 = left.
+        events: ``(n,)`` bit flags :data:`EVENT_STEP`, :data:`EVENT_FALL`, :data:`EVENT_END`.
+    """
+
+    trial_id: str
+    seq0: int
+    t_s: npt.NDArray[np.float64]
+    q: npt.NDArray[np.float64]
+    v: npt.NDArray[np.float64]
+    u_nm: npt.NDArray[np.float32]
+    tau: npt.NDArray[np.float32]
+    belt_mps: npt.NDArray[np.float32]
+    push_n: npt.NDArray[np.float32]
+    stance: npt.NDArray[np.uint8]
+    events: npt.NDArray[np.uint8]
+
+    @property
+    def n(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+_FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
+    ("t_s", "<f8", ()),
+    ("q", "<f8", (7,)),
+    ("v", "<f8", (7,)),
+    ("u_nm", "<f4", (4,)),
+    ("tau", "<f4", ()),
+    ("belt_mps", "<f4", ()),
+    ("push_n", "<f4", ()),
+    ("stance", "u1", ()),
+    ("events", "u1", ()),
+)
+
+
+def encode_telemetry(batch: TelemetryBatch) -> bytes:
+    """Serialize a batch into the binary layout of the module docstring."""
+    n = batch.n
+    if n < 1:
+        raise InputError("batch.t_s", "a telemetry batch is empty", "send at least one frame")
+    tid = batch.trial_id.encode()
+    parts = [_HEADER.pack(TELEMETRY_MAGIC, TELEMETRY_VERSION, FRAME_SIZE, batch.seq0, n, len(tid))]
+    parts.append(tid)
+    for name, dtype, shape in _FIELDS:
+        arr = np.ascontiguousarray(getattr(batch, name), dtype=dtype)
+        if arr.shape != (n, *shape):
+            raise InputError(
+                f"batch.{name}", f"shape {arr.shape} != {(n, *shape)}", "give one row per frame"
+            )
+        parts.append(arr.tobytes())
+    return b"".join(parts)
+
+
+def decode_telemetry(payload: bytes) -> TelemetryBatch:
+    """Parse one binary telemetry message.
+
+    Raises:
+        InputError: if the payload is not a well-formed version-1 telemetry batch.
+    """
+    if len(payload) < _HEADER.size:
+        raise InputError(
+            "telemetry", f"{len(payload)} bytes is shorter than the header", "send a full batch"
+        )
+    magic, version, frame_size, seq0, n, id_len = _HEADER.unpack_from(payload, 0)
+    if magic != TELEMETRY_MAGIC:
+        raise InputError("telemetry.magic", f"{magic!r} is not {TELEMETRY_MAGIC!r}", "encode "
+                         "with shared.schemas.bridge.encode_telemetry")
+    if version != TELEMETRY_VERSION or frame_size != FRAME_SIZE:
+        raise InputError(
+            "telemetry.version",
+            f"version {version} / frame size {frame_size} is not {TELEMETRY_VERSION} / "
+            f"{FRAME_SIZE}",
+            "upgrade the sender or the bridge so both speak the same telemetry version",
+        )
+    expected = _HEADER.size + id_len + n * FRAME_SIZE
+    if n < 1 or len(payload) != expected:
+        raise InputError(
+            "telemetry.n", f"{len(payload)} bytes for {n} frames (expected {expected})",
+            "send whole frames",
+        )
+    offset = _HEADER.size
+    try:
+        trial_id = payload[offset : offset + id_len].decode()
+    except UnicodeDecodeError as exc:
+        raise InputError("telemetry.trial_id", "is not UTF-8", "encode it as UTF-8") from exc
+    offset += id_len
+    arrays: dict[str, np.ndarray] = {}
+    for name, dtype, shape in _FIELDS:
+        count = n * int(np.prod(shape, dtype=int))
+        arr = np.frombuffer(payload, dtype=dtype, count=count, offset=offset)
+        offset += arr.nbytes
+        arrays[name] = arr.reshape((n, *shape)).astype(np.dtype(dtype).newbyteorder("="))
+    return TelemetryBatch(trial_id=trial_id, seq0=int(seq0), **arrays)
