@@ -15,6 +15,7 @@ did survive is served by the cache's single flight, not solved twice.
 
 from __future__ import annotations
 
+import contextlib
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -151,6 +152,7 @@ class BatchHandle:
         self._outage = False
         #: Times pending tasks were published again after a broker restart.
         self.resubmissions = 0
+        self._pubsub: Any = None
         for outcome in done.values():
             self._complete(outcome)
 
@@ -264,7 +266,45 @@ class BatchHandle:
                     "(gaitpref worker), raise the timeout, or cancel() the batch"
                 )
             if not new:
-                self._sleep(self.settings.poll_interval_s)
+                self._idle(self.settings.poll_interval_s)
+        self.close()
+
+    # ---- result notifications ------------------------------------------------------------------
+    def _subscribe(self) -> None:
+        """Subscribe to the result channels of the pending tasks (Celery's Redis backend
+        publishes each result on its key), so a finished gait wakes the waiter at once."""
+        ids = [t for i in self.pending if (t := self.task_ids[i]) is not None]
+        if not ids:
+            return
+        try:
+            pubsub = self._backend_client.pubsub(ignore_subscribe_messages=True)
+            pubsub.subscribe(*[self.app.backend.get_key_for_task(t) for t in ids])
+        except _UNAVAILABLE_ERRORS:
+            return
+        self._pubsub = pubsub
+
+    def _idle(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for a result notification (polling is the backstop)."""
+        if self._pubsub is None:
+            self._subscribe()
+        if self._pubsub is None:
+            self._sleep(timeout_s)
+            return
+        try:
+            self._pubsub.get_message(timeout=timeout_s)
+        except _UNAVAILABLE_ERRORS:
+            self._close_pubsub()
+            self._sleep(min(timeout_s, 0.1))
+
+    def _close_pubsub(self) -> None:
+        if self._pubsub is not None:
+            with contextlib.suppress(*_UNAVAILABLE_ERRORS):
+                self._pubsub.close()
+            self._pubsub = None
+
+    def close(self) -> None:
+        """Release the handle's result subscription (the results stay available)."""
+        self._close_pubsub()
 
     def wait(self, *, timeout_s: float | None = None) -> None:
         """Block until every gait finished (see :meth:`as_completed` for the errors)."""
@@ -291,6 +331,7 @@ class BatchHandle:
         if ids:
             self._backoff(lambda: self.app.control.revoke(ids, terminate=terminate))
         self._cancelled = True
+        self.close()
         return ids
 
 

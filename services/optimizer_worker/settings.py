@@ -97,8 +97,8 @@ class WorkerSettings(BaseSettings):
 
     #: Client: how long to keep retrying an unreachable Redis before giving up [s].
     connect_timeout_s: Annotated[float, Field(gt=0)] = 10.0
-    #: Client: result polling period [s].
-    poll_interval_s: Annotated[float, Field(gt=0)] = 0.02
+    #: Client: result polling period [s] (a backstop: results also arrive by notification).
+    poll_interval_s: Annotated[float, Field(gt=0)] = 0.25
 
     worker_log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 

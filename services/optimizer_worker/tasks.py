@@ -229,6 +229,7 @@ def register(app: Celery, settings: WorkerSettings) -> None:
 
     @app.task(
         bind=True,
+        shared=False,  # this app's task only: every app built by make_app gets its own
         name=SOLVE_TASK_NAME,
         acks_late=True,
         reject_on_worker_lost=True,

@@ -123,11 +123,7 @@ class WorkerProcess:
         self.proc = None
 
 
-@pytest.fixture
-def worker_factory(tmp_path: Path) -> Iterator[Callable[..., WorkerProcess]]:
-    """Start real worker subprocesses; every one is stopped (by pid / process group) afterwards."""
-    workers: list[WorkerProcess] = []
-
+def _factory(logdir: Path, workers: list[WorkerProcess]) -> Callable[..., WorkerProcess]:
     def make(
         broker_url: str,
         *,
@@ -140,7 +136,7 @@ def worker_factory(tmp_path: Path) -> Iterator[Callable[..., WorkerProcess]]:
         worker = WorkerProcess(
             broker_url=broker_url,
             name=name,
-            log_path=tmp_path / f"{name}.log",
+            log_path=logdir / f"{name}.log",
             concurrency=concurrency,
             solver_options=solver_options,
             env=env,
@@ -151,8 +147,28 @@ def worker_factory(tmp_path: Path) -> Iterator[Callable[..., WorkerProcess]]:
             worker.wait_ready()
         return worker
 
+    return make
+
+
+@pytest.fixture
+def worker_factory(tmp_path: Path) -> Iterator[Callable[..., WorkerProcess]]:
+    """Start real worker subprocesses; every one is stopped (by pid / process group) afterwards."""
+    workers: list[WorkerProcess] = []
     try:
-        yield make
+        yield _factory(tmp_path, workers)
+    finally:
+        for worker in workers:
+            worker.stop()
+
+
+@pytest.fixture(scope="module")
+def module_worker_factory(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[Callable[..., WorkerProcess]]:
+    """Like :func:`worker_factory`, for workers shared by the tests of one module."""
+    workers: list[WorkerProcess] = []
+    try:
+        yield _factory(tmp_path_factory.mktemp("workers"), workers)
     finally:
         for worker in workers:
             worker.stop()

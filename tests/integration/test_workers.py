@@ -1,0 +1,220 @@
+"""Real optimizer workers on a real redis-server: batches, cache, lost workers, broker restarts.
+
+Worker processes are real Celery workers started as subprocesses (``OMP_NUM_THREADS=1``), each
+building the real NLP at start-up; every gait is a real IPOPT solve (a coarse mesh keeps them
+short). Solve counts come from the cache's counters, never from a clock.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+import redis
+
+from services.optimizer_worker.cache import GaitCache
+from services.optimizer_worker.celery_app import SOLVE_TASK_NAME, make_app
+from services.optimizer_worker.client import BatchHandle, GaitOutcome, submit_batch
+from services.optimizer_worker.settings import WorkerSettings
+from services.optimizer_worker.tasks import RejectedRequestError
+from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
+from shared.robot_model import AmberParams
+from shared.schemas.gait import SolverOptions
+
+pytestmark = pytest.mark.integration
+
+#: A coarse mesh: real solves of about a second on this machine.
+OPTIONS = SolverOptions(n_nodes=10)
+MODEL_ID = AmberParams().model_id
+#: The paper's AMBER-P a* and grid neighbours (project action order).
+A_STAR = [0.44, 0.54, 0.076, -0.6, 0.32]
+
+
+def neighbour(dv: float = 0.0, dl: float = 0.0, dc: float = 0.0) -> list[float]:
+    a = list(A_STAR)
+    a[0] = round(a[0] + dv, 6)
+    a[2] = round(a[2] + dc, 6)
+    a[4] = round(a[4] + dl, 6)
+    return a
+
+
+def settings_for(url: str) -> WorkerSettings:
+    return WorkerSettings(broker_url=url, solver_options=OPTIONS, connect_timeout_s=5.0)
+
+
+def cache_for(url: str) -> GaitCache:
+    return GaitCache(redis.Redis.from_url(url))
+
+
+def solve_counts(cache: GaitCache, actions: list[list[float]]) -> list[int]:
+    h = OPTIONS.options_hash()
+    return [cache.solve_count(cache.key(MODEL_ID, h, a)) for a in actions]
+
+
+@pytest.fixture(scope="module")
+def pool(redis_server: str, module_worker_factory: Callable[..., Any]) -> list[Any]:
+    """Two single-process workers on the session redis, shared by the tests of this module."""
+    workers = [module_worker_factory(redis_server, solver_options=OPTIONS, wait=False)
+               for _ in range(2)]
+    for w in workers:
+        w.wait_ready()
+    return workers
+
+
+def test_batch_of_four_in_submission_order_then_served_from_cache(
+    redis_server: str, pool: list[Any]
+) -> None:
+    actions = [neighbour(), neighbour(dv=0.05), neighbour(dl=-0.05), neighbour(dv=0.05, dl=-0.05)]
+    cache = cache_for(redis_server)
+    assert solve_counts(cache, actions) == [0, 0, 0, 0]
+    app = make_app(settings_for(redis_server))
+    progress: list[tuple[int, int, int]] = []
+
+    def on_progress(outcome: GaitOutcome, done: int, total: int) -> None:
+        progress.append((outcome.index, done, total))
+
+    handle = submit_batch(actions, app=app, on_progress=on_progress)
+    results = handle.results(timeout_s=150)
+
+    assert [o.index for o in results] == [0, 1, 2, 3]
+    for outcome, action in zip(results, actions, strict=True):
+        assert outcome.error is None, outcome.error
+        assert outcome.result is not None
+        assert outcome.result.action == action
+        assert outcome.result.model_id == MODEL_ID
+        assert outcome.result.options_hash == OPTIONS.options_hash()
+        assert not outcome.result.cache_hit
+    assert sorted(i for i, _, _ in progress) == [0, 1, 2, 3]
+    assert [d for _, d, _ in progress] == [1, 2, 3, 4]
+    assert solve_counts(cache, actions) == [1, 1, 1, 1]
+    # Two workers, four gaits: the last two start after a neighbour is cached -> warm starts.
+    if all(o.success for o in results):
+        assert any(o.result is not None and o.result.warm_start_id for o in results)
+
+    # The same actions again, through the workers (client-side lookup off) and the client.
+    again = submit_batch([actions[0], actions[2], actions[0]], app=app, use_cache=False)
+    via_workers = again.results(timeout_s=60)
+    direct = submit_batch([actions[1]], app=app).results(timeout_s=5)
+    expected_hits = [results[0].success, results[2].success, results[0].success]
+    assert [o.cache_hit for o in via_workers] == expected_hits
+    assert direct[0].cache_hit == results[1].success
+    assert direct[0].task_id is None or not results[1].success
+    successes = [int(o.success) for o in results]
+    # Failures are not cached: each failed action was solved once more.
+    assert solve_counts(cache, actions) == [
+        1 + 2 * (1 - successes[0]), 2 - successes[1], 2 - successes[2], 1
+    ]
+
+
+def test_malformed_payload_is_rejected_once_naming_the_field(
+    redis_server: str, pool: list[Any]
+) -> None:
+    app = make_app(settings_for(redis_server))
+    bad = app.send_task(SOLVE_TASK_NAME, args=[{"action": [0.44, 0.54]}])
+    with pytest.raises(RejectedRequestError) as info:
+        bad.get(timeout=30)
+    assert info.value.field == "request.action"
+    assert "5 items" in str(info.value) or "at least 5" in str(info.value)
+    outside = app.send_task(SOLVE_TASK_NAME, args=[{"action": [0.9, 0.54, 0.076, -0.6, 0.32]}])
+    with pytest.raises(RejectedRequestError, match=r"request\.action\.velocity_mps"):
+        outside.get(timeout=30)
+    assert bad.state == "FAILURE" and outside.state == "FAILURE"
+    time.sleep(1.0)  # a retry would have been received again by now
+    received = [tid for w in pool for tid in w.received()]
+    assert received.count(bad.id) == 1 and received.count(outside.id) == 1
+    # The client refuses bad actions before anything is sent, naming index and coordinate.
+    with pytest.raises(InputError, match=r"actions\[1\]\.step_length_m"):
+        submit_batch([A_STAR, [0.44, 0.54, 0.076, -0.6, 0.9]], app=app)
+
+
+def test_sigkilled_worker_mid_solve_batch_completes_each_action_once(
+    redis_server: str, worker_factory: Callable[..., Any]
+) -> None:
+    victim, survivor = (
+        worker_factory(redis_server, solver_options=OPTIONS, wait=False) for _ in range(2)
+    )
+    victim.wait_ready()
+    survivor.wait_ready()
+    actions = [neighbour(dc=0.02), neighbour(dc=0.02, dv=-0.05), neighbour(dc=0.04),
+               neighbour(dc=0.04, dl=0.05)]
+    cache = cache_for(redis_server)
+    assert solve_counts(cache, actions) == [0, 0, 0, 0]
+    app = make_app(settings_for(redis_server))
+    handle = submit_batch(actions, app=app)
+
+    # Kill the victim while it holds the solve lock of its task (i.e. mid-solve).
+    deadline = time.monotonic() + 60
+    killed_task: str | None = None
+    while killed_task is None and time.monotonic() < deadline:
+        for tid in victim.received():
+            if tid in handle.task_ids:
+                idx = handle.task_ids.index(tid)
+                key = cache.key(MODEL_ID, OPTIONS.options_hash(), actions[idx])
+                if cache.lock_holder(key) == tid:
+                    killed_task = tid
+        time.sleep(0.02)
+    assert killed_task is not None, "the victim never started a solve"
+    t_kill = time.monotonic()
+    victim.kill()
+
+    results = handle.results(timeout_s=120)
+    assert [o.index for o in results] == [0, 1, 2, 3]
+    assert all(o.error is None and o.result is not None for o in results)
+    assert [o.result.action for o in results if o.result] == actions
+    assert killed_task in survivor.received(), "the killed worker's task never ran again"
+    assert time.monotonic() - t_kill < 90
+    # Exactly one solve per action: the killed attempt never completed, its rerun did.
+    assert solve_counts(cache, actions) == [1, 1, 1, 1]
+
+
+def _restart_batch(handle: BatchHandle, server_restart: Callable[[], None]) -> list[GaitOutcome]:
+    first = next(handle.as_completed(timeout_s=90))
+    assert first.result is not None
+    server_restart()
+    return handle.results(timeout_s=120)
+
+
+def test_redis_restart_mid_batch_client_reconnects_and_completes(
+    redis_factory: Callable[..., Any], worker_factory: Callable[..., Any]
+) -> None:
+    server = redis_factory()  # its own, non-persistent: a restart loses queue and results
+    url: str = server.url
+    worker_factory(url, solver_options=OPTIONS)
+    actions = [neighbour(dl=0.05), neighbour(dl=0.05, dv=0.05), neighbour(dl=0.05, dc=0.02)]
+    app = make_app(settings_for(url))
+    handle = submit_batch(actions, app=app)
+    t0 = time.monotonic()
+    results = _restart_batch(handle, lambda: server.restart(down_s=1.0))
+    assert time.monotonic() - t0 < 130
+    assert [o.index for o in results] == [0, 1, 2]
+    assert all(o.result is not None for o in results), [o.error for o in results]
+    assert handle.resubmissions >= 1
+
+
+def test_unreachable_redis_fails_clearly_and_does_not_hang(
+    redis_factory: Callable[..., Any],
+) -> None:
+    server = redis_factory()
+    url: str = server.url
+    server.stop()
+    settings = WorkerSettings(broker_url=url, solver_options=OPTIONS, connect_timeout_s=2.0)
+    t0 = time.monotonic()
+    with pytest.raises(ServiceUnavailableError, match="Redis unreachable"):
+        submit_batch([A_STAR], app=make_app(settings))
+    assert time.monotonic() - t0 < 15
+
+
+def test_batch_timeout_and_cancel_without_workers(redis_factory: Callable[..., Any]) -> None:
+    server = redis_factory()
+    url: str = server.url
+    app = make_app(settings_for(url))
+    handle = submit_batch([A_STAR, neighbour(dv=0.05)], app=app)
+    t0 = time.monotonic()
+    with pytest.raises(BatchTimeoutError, match="2 of 2 gaits"):
+        handle.results(timeout_s=1.0)
+    assert time.monotonic() - t0 < 5
+    revoked = handle.cancel()
+    assert sorted(revoked) == sorted(t for t in handle.task_ids if t)
+    assert list(handle.as_completed(timeout_s=1.0)) == []
