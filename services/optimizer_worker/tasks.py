@@ -186,7 +186,10 @@ def run_solve(task: Task, payload: Any, settings: WorkerSettings) -> dict[str, A
         def solve(ws_id: str | None) -> GaitResult:
             warm = cache.warm_start(ws_id) if ws_id is not None else None
             solver = state.solver_for(options)
-            result = solver.solve(request.action, warm_start=warm)
+            try:
+                result = solver.solve(request.action, warm_start=warm)
+            except InputError as exc:  # the core's own validation of the action
+                raise RejectedRequestError(exc.field, exc.problem, exc.fix) from None
             return result.model_copy(
                 update={"warm_start_id": ws_id if warm is not None else None}
             )

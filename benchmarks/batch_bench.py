@@ -1,0 +1,212 @@
+"""Batch-solving benchmark: worker scaling, per-task queue overhead, cache-hit latency.
+
+Starts its own ``redis-server`` on a free loopback port and real ``gaitpref worker``
+subprocesses, then in one run:
+
+1. solves the same 8 grid gaits with 1 worker process, then (cache flushed) with 2: speedup of
+   the batch wall time (warm starts off in both, so each solve is the same work);
+2. sends 40 requests for cached gaits through the workers (client-side lookup off): the
+   submit-to-result latency minus the time spent inside the task is the queue overhead
+   (publish, broker round trip, JSON (de)serialization, result store and notification);
+3. serves 40 cached gaits from the client-side lookup (``submit_batch`` of a cached action).
+
+Usage::
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/batch_bench.py [--n-nodes 20] [--gaits 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import redis  # noqa: E402
+
+from services.optimizer_worker.celery_app import make_app  # noqa: E402
+from services.optimizer_worker.client import submit_batch  # noqa: E402
+from services.optimizer_worker.settings import WorkerSettings  # noqa: E402
+from shared.action_space import ActionSpace  # noqa: E402
+from shared.schemas.gait import SolverOptions  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
+    binary = shutil.which("redis-server")
+    if binary is None:
+        sys.exit("redis-server not found: install it (scripts/test.sh does)")
+    port = free_port()
+    proc = subprocess.Popen(
+        [binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
+         "--dir", str(workdir)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    url = f"redis://127.0.0.1:{port}/0"
+    client = redis.Redis.from_url(url)
+    for _ in range(200):
+        try:
+            client.ping()
+            return proc, url
+        except redis.exceptions.ConnectionError:
+            time.sleep(0.02)
+    proc.kill()
+    sys.exit("redis-server did not start")
+
+
+def start_worker(
+    url: str, *, concurrency: int, options: SolverOptions, log: Path, warm: bool
+) -> subprocess.Popen[bytes]:
+    env = dict(os.environ)
+    env.update(
+        OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
+        GAITPREF_SOLVER_OPTIONS=options.model_dump_json(),
+        GAITPREF_MAX_WARM_START_DISTANCE="4.0" if warm else "0",
+        GAITPREF_WORKER_LOG_LEVEL="INFO",
+    )
+    with log.open("ab") as fh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.optimizer_worker.worker_commands", "worker",
+             "--concurrency", str(concurrency), "--broker", url,
+             "--hostname", f"bench{concurrency}-{os.getpid()}@localhost"],
+            cwd=REPO, env=env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+        )
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        text = log.read_text(errors="replace")
+        if " ready." in text and text.count("built NLP") >= concurrency:
+            return proc
+        if proc.poll() is not None:
+            sys.exit(f"worker exited:\n{text[-2000:]}")
+        time.sleep(0.1)
+    stop(proc)
+    sys.exit("worker not ready")
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def median(xs: list[float]) -> float:
+    return statistics.median(xs) if xs else float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n-nodes", type=int, default=SolverOptions().n_nodes)
+    ap.add_argument("--gaits", type=int, default=8)
+    ap.add_argument("--latency-samples", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true", help="print the figures as JSON too")
+    args = ap.parse_args()
+
+    import numpy as np
+
+    options = SolverOptions(n_nodes=args.n_nodes)
+    space = ActionSpace.paper_default()
+    grid = space.grid()
+    rng = np.random.default_rng(args.seed)
+    actions = grid[rng.choice(len(grid), size=args.gaits, replace=False)].tolist()
+
+    tmp = Path(tempfile.mkdtemp(prefix="batch_bench_"))
+    redis_proc, url = start_redis(tmp)
+    client = redis.Redis.from_url(url)
+    settings = WorkerSettings(broker_url=url, solver_options=options)
+    app = make_app(settings)
+    figures: dict[str, float] = {}
+    try:
+        walls: dict[int, float] = {}
+        solve_times: list[float] = []
+        successes: dict[int, int] = {}
+        for n_proc in (1, 2):
+            client.delete(*client.keys("gaitpref:gait:*") or ["-"])
+            worker = start_worker(
+                url, concurrency=n_proc, options=options, log=tmp / f"w{n_proc}.log", warm=False
+            )
+            try:
+                t0 = time.perf_counter()
+                outcomes = submit_batch(actions, app=app).results(timeout_s=1800)
+                walls[n_proc] = time.perf_counter() - t0
+            finally:
+                stop(worker)
+            successes[n_proc] = sum(o.success for o in outcomes)
+            solve_times += [o.result.wall_time_s for o in outcomes if o.result is not None]
+            print(f"{n_proc} worker process(es): {args.gaits} gaits in {walls[n_proc]:.2f} s "
+                  f"({successes[n_proc]}/{args.gaits} converged)")
+        speedup = walls[1] / walls[2]
+        figures.update(wall_1proc_s=walls[1], wall_2proc_s=walls[2], speedup=speedup)
+
+        # Queue overhead and cache hits (the 2-process run left the gaits cached).
+        worker = start_worker(url, concurrency=1, options=options, log=tmp / "w_lat.log",
+                              warm=True)
+        try:
+            cached = [a for a, o in zip(actions, outcomes, strict=True) if o.success] or actions
+            # Upper bound of the queue overhead: the whole round trip of a task that does no
+            # solve (publish, broker, worker's cache GET + JSON of a full gait, result store,
+            # notification).
+            overhead: list[float] = []
+            for i in range(args.latency_samples):
+                a = cached[i % len(cached)]
+                t0 = time.perf_counter()
+                out = submit_batch([a], app=app, use_cache=False).results(timeout_s=30)[0]
+                overhead.append(time.perf_counter() - t0)
+                assert out.task_id is not None
+            hits: list[float] = []
+            for i in range(args.latency_samples):
+                a = cached[i % len(cached)]
+                t0 = time.perf_counter()
+                out = submit_batch([a], app=app).results(timeout_s=30)[0]
+                hits.append(time.perf_counter() - t0)
+                assert out.cache_hit or not out.success
+        finally:
+            stop(worker)
+        figures.update(
+            queue_overhead_median_ms=1e3 * median(overhead),
+            cache_hit_median_ms=1e3 * median(hits),
+            solve_median_s=median(solve_times),
+        )
+        per_core = args.gaits / walls[2] / 2 * 3600
+        figures["gaits_per_core_hour"] = per_core
+
+        print()
+        print(f"{'figure':<44}{'measured':>12}{'target':>12}")
+        print(f"{'speedup 2 vs 1 worker process':<44}{speedup:>11.2f}x{'>= 1.8x':>12}")
+        print(f"{'median solve time [s]':<44}{median(solve_times):>12.3f}{'':>12}")
+        print(f"{'per-task queue overhead, median [ms]':<44}"
+              f"{1e3 * median(overhead):>12.1f}{'<= 10':>12}")
+        print(f"{'cache-hit latency (client lookup), median [ms]':<44}"
+              f"{1e3 * median(hits):>12.1f}{'<= 50':>12}")
+        print(f"{'throughput per core [gaits/h] (n_nodes=' + str(args.n_nodes) + ')':<44}"
+              f"{per_core:>12.0f}{'':>12}")
+        if args.json:
+            print(json.dumps(figures, indent=2))
+    finally:
+        redis_proc.send_signal(signal.SIGTERM)
+        redis_proc.wait(timeout=10)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
