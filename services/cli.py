@@ -39,6 +39,9 @@ def _register() -> None:
     from services.optimizer_worker import commands as optimizer_commands
 
     optimizer_commands.register(app)
+    from services.optimizer_worker import worker_commands
+
+    worker_commands.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:
