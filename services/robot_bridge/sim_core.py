@@ -285,6 +285,35 @@ class AmberSim:
         acc = pin.getFrameClassicalAcceleration(model, data, fid, lwa).linear
         return _Kin(M=M, h=h, p=p, J=J, drift=acc[[0, 2]], p_swing=ps, J_swing=Js)
 
+    def stance_kkt(
+        self, kin: _Kin, *, push_n: float = 0.0, belt_acc_mps2: float = 0.0
+    ) -> FloatArray:
+        """Rigid stance-contact dynamics as affine maps of the torque, one KKT solve.
+
+        ``[M, -J^T; J, 0] X = R``, columns of ``R``: 0 the controller's nominal drift
+        ``[-h; -dJ v]`` (foot pinned, no push), 1-4 the torque map ``[B; 0]``, 5 what only the
+        plant knows (the push, the belt and the Baumgarte drift correction).
+
+        Returns:
+            ``X`` ``(nv + 2, 6)``: rows ``a`` then ``lambda = [f_x, f_z]`` [N]; so
+            ``a = X[:nv, 0] + X[:nv, 1:5] u (+ X[:nv, 5])``.
+        """
+        assert self.state is not None
+        s, wb, n = self.state, self.options.baumgarte_omega_radps, NV + 2
+        K = np.zeros((n, n))
+        K[:NV, :NV] = kin.M
+        K[:NV, NV:] = -kin.J.T
+        K[NV:, :NV] = kin.J
+        R = np.zeros((n, 6))
+        R[:NV, 0] = -kin.h
+        R[NV:, 0] = -kin.drift
+        R[:NV, 1:5] = self._B
+        R[BASE_X, 5] = push_n
+        v_err = kin.J @ s.v + np.array([s.belt_mps, 0.0])
+        R[NV:, 5] = -2.0 * wb * v_err - wb * wb * (kin.p - s.contact_xz)
+        R[NV, 5] -= belt_acc_mps2
+        return np.asarray(np.linalg.solve(K, R), dtype=np.float64)
+
     def phase(self, q: FloatArray, stance: int) -> float:
         """Phase ``tau(q)`` of the loaded gait with ``stance`` in stance [-] (not clamped)."""
         assert self._gait is not None
@@ -368,10 +397,8 @@ class AmberSim:
             raise InputError("sim.state", "the robot has fallen", "load() a new gait first")
         events = 0
         h_dt = self.dt_s / o.substeps
-        wb = o.baumgarte_omega_radps
         u = np.zeros(4)
         push = self._push(s.t_s)
-        n = NV + 2
         for sub in range(o.substeps):
             kin = self._kinematics(s.q, s.v, s.stance)
             if self._touchdown(kin):
@@ -383,24 +410,7 @@ class AmberSim:
             target = self._belt_target(s.t_s)
             dv_max = o.treadmill_accel_mps2 * h_dt
             belt_acc = min(max(target - s.belt_mps, -dv_max), dv_max) / h_dt
-            M, h, p, J = kin.M, kin.h, kin.p, kin.J
-            Jv = J @ s.v
-            # KKT of the rigid stance contact. Columns: 0 the controller's nominal drift (foot
-            # pinned, no push), 1-4 the torques, 5 what only the plant knows (push, belt,
-            # Baumgarte drift correction).
-            K = np.zeros((n, n))
-            K[:NV, :NV] = M
-            K[:NV, NV:] = -J.T
-            K[NV:, :NV] = J
-            R = np.zeros((n, 6))
-            R[:NV, 0] = -h
-            R[NV:, 0] = -kin.drift
-            R[:NV, 1:5] = self._B
-            R[BASE_X, 5] = push
-            v_err = Jv + np.array([s.belt_mps, 0.0])
-            R[NV:, 5] = -2.0 * wb * v_err - wb * wb * (p - s.contact_xz)
-            R[NV, 5] -= belt_acc
-            X = np.asarray(np.linalg.solve(K, R), dtype=np.float64)
+            X = self.stance_kkt(kin, push_n=push, belt_acc_mps2=belt_acc)
             if sub == 0:
                 y, dy, Jy, dJy, _ = self.outputs(s.q, s.v, s.stance)
                 u = self._control(y, dy, Jy, dJy, X[:NV, 0], X[:NV, 1:5], s.stance)
