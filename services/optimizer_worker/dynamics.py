@@ -128,7 +128,7 @@ def build_dynamics(params: AmberParams) -> AmberDynamics:
 
     # Lagrangian: D = sum m Jc^T Jc + I Jw^T Jw + armature; V = sum m g z_com.
     D = ca.SX.zeros(NV, NV)
-    V = 0
+    V = ca.SX(0)
     for mass, inertia, com, phi in bodies:
         Jc = ca.jacobian(com, q)
         Jw = ca.jacobian(phi, q)
