@@ -245,3 +245,32 @@ def test_verify_refuses_a_gait_of_another_model(released: GaitResult) -> None:
         verify.verify_gait(released, other, poincare=False)
     with pytest.raises(InputError, match="trajectory"):
         verify.check_constraints(released, AmberParams())
+
+
+@pytest.fixture(scope="module")
+def solved_a_star(params: AmberParams) -> GaitResult:
+    solver_mod = pytest.importorskip(
+        "services.optimizer_worker.solver", reason="the optimizer (H1's solver.py) is not there"
+    )
+    solver = solver_mod.GaitSolver(params, options=SolverOptions())
+    result: GaitResult = solver.solve(A_STAR_P)
+    return result
+
+
+def test_our_optimizer_solves_paper_a_star_and_it_verifies(
+    solved_a_star: GaitResult, params: AmberParams
+) -> None:
+    """The paper's AMBER-P a* solved by our NLP: every constraint holds, the gait walks."""
+    res = solved_a_star
+    assert res.success, res.message
+    assert res.trajectory is not None
+    rep = verify.verify_gait(res, params, n_steps=10, options=SolverOptions())
+    assert rep.constraints is not None
+    assert rep.constraints.max_violation <= 1e-6, (rep.constraints.worst, rep.constraints)
+    s = rep.simulation
+    assert not s.fell and s.n_completed == 10
+    assert s.step_time_rel_error_max <= 0.02
+    assert s.velocity_rel_error_max <= 0.02
+    assert s.step_length_rel_error_max <= 0.02
+    assert rep.stability is not None and rep.stability.stable
+    assert rep.ok
