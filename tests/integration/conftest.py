@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from datetime import datetime
 from pathlib import Path
 
 import pytest
@@ -96,6 +97,17 @@ class WorkerProcess:
     def received(self) -> list[str]:
         """Task ids this worker has taken from the queue, in order."""
         return re.findall(r"Task gaitpref\.solve_gait\[([0-9a-f-]+)\] received", self.log())
+
+    def received_at(self, task_id: str) -> float | None:
+        """Wall-clock time [s since the epoch] this worker took ``task_id`` (last time)."""
+        pattern = (
+            r"\[(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}): INFO/MainProcess\] "
+            rf"Task gaitpref\.solve_gait\[{re.escape(task_id)}\] received"
+        )
+        stamps = re.findall(pattern, self.log())
+        if not stamps:
+            return None
+        return datetime.strptime(stamps[-1], "%Y-%m-%d %H:%M:%S,%f").timestamp()
 
     def kill(self, sig: int = signal.SIGKILL) -> None:
         """Send ``sig`` to the worker's whole process group (main process and pool)."""

@@ -130,8 +130,9 @@ def test_malformed_payload_is_rejected_once_naming_the_field(
 
 
 def test_sigkilled_worker_mid_solve_batch_completes_each_action_once(
-    redis_server: str, worker_factory: Callable[..., Any]
+    redis_factory: Callable[..., Any], worker_factory: Callable[..., Any]
 ) -> None:
+    redis_server = redis_factory().url  # only these two workers consume from it
     victim, survivor = (
         worker_factory(redis_server, solver_options=OPTIONS, wait=False) for _ in range(2)
     )
@@ -157,13 +158,17 @@ def test_sigkilled_worker_mid_solve_batch_completes_each_action_once(
         time.sleep(0.02)
     assert killed_task is not None, "the victim never started a solve"
     t_kill = time.monotonic()
+    wall_kill = time.time()
     victim.kill()
 
     results = handle.results(timeout_s=120)
     assert [o.index for o in results] == [0, 1, 2, 3]
     assert all(o.error is None and o.result is not None for o in results)
     assert [o.result.action for o in results if o.result] == actions
-    assert killed_task in survivor.received(), "the killed worker's task never ran again"
+    rerun_at = survivor.received_at(killed_task)
+    assert rerun_at is not None, "the killed worker's task never ran again"
+    # kombu restores it after the visibility timeout (24 s) at the next sweep (1 s).
+    assert rerun_at - wall_kill < 30.0
     assert time.monotonic() - t_kill < 90
     # Exactly one solve per action: the killed attempt never completed, its rerun did.
     assert solve_counts(cache, actions) == [1, 1, 1, 1]

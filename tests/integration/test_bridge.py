@@ -1,0 +1,310 @@
+"""The robot bridge end to end on loopback: learner client, bridge and simulated robot, each on
+its own zenoh session (explicit tcp endpoints on a free 127.0.0.1 port, multicast scouting off).
+
+The watchdog test runs the simulated robot as a separate process and freezes it (SIGSTOP), as a
+hung controller or a cut cable would; every process is stopped by pid and every session closed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services.robot_bridge.bridge import Bridge
+from services.robot_bridge.client import RobotClient
+from services.robot_bridge.gaits import command_from_released, load_released, reference_dir
+from services.robot_bridge.settings import BridgeSettings, SimRobotSettings, ZenohSettings
+from services.robot_bridge.sim_core import SimOptions
+from services.robot_bridge.sim_robot import SimRobot
+from services.robot_bridge.summary import TelemetryLog
+from services.robot_bridge.transport import open_session
+from shared import keys
+from shared.schemas.bridge import (
+    GaitCommand,
+    TrialState,
+    TrialSummary,
+    decode_telemetry,
+    encode_telemetry,
+)
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+AMBER_P = reference_dir(REPO_ROOT) / "icra2021" / "amber_p.json"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def a_star() -> dict[str, Any]:
+    if not AMBER_P.exists():
+        pytest.skip(f"reference data absent: {AMBER_P}")
+    return load_released(AMBER_P, 19)
+
+
+@dataclass
+class Rig:
+    endpoint: str
+    bridge: Bridge
+    client: RobotClient
+    robot: SimRobot | None
+    session: Any  # the learner's session (for raw puts and extra subscribers)
+
+
+@contextmanager
+def rig(
+    robot_id: str,
+    *,
+    real_time_factor: float = 0.0,
+    watchdog_s: float = 0.5,
+    in_process_robot: bool = True,
+    sim: SimOptions | None = None,
+) -> Iterator[Rig]:
+    """Bridge (router, listening), robot and learner (clients), each with its own session."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bridge_settings = BridgeSettings(
+        robot_id=robot_id, listen=[endpoint], watchdog_timeout_s=watchdog_s
+    )
+    with ExitStack() as stack:
+        bridge_session = stack.enter_context(open_session(bridge_settings.zenoh))
+        bridge = stack.enter_context(Bridge(bridge_session, bridge_settings))
+        robot = None
+        if in_process_robot:
+            robot_settings = SimRobotSettings(
+                robot_id=robot_id, connect=[endpoint], real_time_factor=real_time_factor,
+                sim=sim or SimOptions(),
+            )
+            robot_session = stack.enter_context(open_session(robot_settings.zenoh))
+            robot = stack.enter_context(SimRobot(robot_session, robot_settings))
+        learner_session = stack.enter_context(open_session(ZenohSettings(mode="client", connect=[endpoint])))
+        client = stack.enter_context(RobotClient(learner_session, robot_id))
+        if in_process_robot:
+            _wait(lambda: bridge.robot_model_id is not None, 10.0, "robot model id")
+        time.sleep(0.2)  # let the learner's subscriptions propagate to the bridge
+        yield Rig(endpoint, bridge, client, robot, learner_session)
+
+
+def _wait(pred: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+def test_released_a_star_walks_20_steps_through_the_bridge(a_star: dict[str, Any]) -> None:
+    with rig("it-walk") as r:
+        cmd = command_from_released(a_star, trial_id="walk-1", n_steps=20)
+        summary = r.client.run_trial(cmd, timeout_s=120)
+        assert isinstance(summary, TrialSummary)
+        assert summary.walked and not summary.fell and summary.outcome == "completed"
+        assert summary.steps_taken >= 20
+        assert summary.frames_lost == 0
+        assert summary.frames_received == pytest.approx(summary.duration_s * 1000, abs=1)
+        assert summary.mean_forward_velocity_mps == pytest.approx(a_star["action"][0], rel=0.05)
+        assert summary.peak_impact_velocity_mps == pytest.approx(-a_star["action"][3], rel=0.1)
+        assert summary.mcot is not None and summary.mcot > 0
+        r.client.wait_state("walk-1", "finished")
+        states = [s.state for s in r.client.states if s.trial_id == "walk-1"]
+        assert states == ["accepted", "running", "finished"]
+        assert r.client.errors == []
+
+
+def test_gait_from_the_optimizer_walks_20_steps(a_star: dict[str, Any]) -> None:
+    solver_mod = pytest.importorskip(
+        "services.optimizer_worker.solver", reason="H1's GaitSolver has not landed yet"
+    )
+    result = solver_mod.GaitSolver().solve([0.4399, 0.5425, 0.0759, -0.6040, 0.3190])
+    assert result.success, result.message
+    cmd = GaitCommand.from_gait_result(result, trial_id="opt-1", n_steps=20)
+    with rig("it-opt") as r:
+        summary = r.client.run_trial(cmd, timeout_s=120)
+        assert isinstance(summary, TrialSummary)
+        assert summary.walked and summary.steps_taken >= 20, summary.reason
+
+
+def test_wrong_alpha_falls_and_is_reported_as_a_fall(a_star: dict[str, Any]) -> None:
+    with rig("it-fall") as r:
+        good = command_from_released(a_star, trial_id="bad-1", n_steps=20)
+        bad = good.model_copy(update={"alpha": a_star["bezier"]["matrix"]})  # paper row order
+        summary = r.client.run_trial(bad, timeout_s=60)
+        assert isinstance(summary, TrialSummary)
+        assert summary.fell and not summary.walked and summary.outcome == "fell"
+        assert summary.steps_taken < 20 and summary.reason
+
+
+def test_telemetry_burst_at_1khz_real_time_arrives_without_loss(a_star: dict[str, Any]) -> None:
+    duration_s = 3.0
+    with rig("it-tel", real_time_factor=1.0) as r:
+        listener = TelemetryLog(trial_id="tel-1")
+        arrivals: list[float] = []
+        lock = threading.Lock()
+
+        def on_batch(sample: Any) -> None:
+            batch = decode_telemetry(sample.payload.to_bytes())
+            with lock:
+                listener.add(batch)
+                arrivals.append(time.monotonic())
+
+        sub = r.session.declare_subscriber(
+            keys.robot_key("it-tel", keys.ROBOT_TELEMETRY_LEAF), on_batch
+        )
+        time.sleep(0.2)
+        try:
+            cmd = command_from_released(a_star, trial_id="tel-1", n_steps=None,
+                                        duration_s=duration_s)
+            summary = r.client.run_trial(cmd, timeout_s=30)
+        finally:
+            sub.undeclare()
+        assert isinstance(summary, TrialSummary) and summary.walked
+        n = round(duration_s * 1000)
+        assert summary.frames_received == n and summary.frames_lost == 0
+        assert listener.frames_received == n and listener.frames_lost == 0
+        t = np.asarray(listener.concat("t_s"))
+        np.testing.assert_allclose(np.diff(t), 1e-3, atol=1e-9)
+        # paced in real time: the frames took (about) as long to arrive as they cover
+        assert arrivals[-1] - arrivals[0] == pytest.approx(duration_s, abs=0.3)
+
+
+def test_emergency_stop_stops_the_robot_at_once(a_star: dict[str, Any]) -> None:
+    with rig("it-estop", real_time_factor=1.0) as r:
+        cmd = command_from_released(a_star, trial_id="estop-1", n_steps=200)
+        r.client.send_gait(cmd)
+        r.client.wait_state("estop-1", "accepted")
+        r.client.control("start", "estop-1")
+        r.client.wait_state("estop-1", "running")
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        r.client.control("estop", reason="operator pressed the button")
+        summary = r.client.wait_summary("estop-1", timeout_s=5)
+        latency = time.monotonic() - t0
+        assert summary.outcome == "estopped" and not summary.walked
+        assert latency < 0.25
+        # the robot stopped within a few control periods of the request
+        assert r.robot is not None and not r.robot.running
+        assert summary.duration_s < 0.5 + latency + 0.3
+
+
+def test_watchdog_aborts_when_telemetry_stops(a_star: dict[str, Any], tmp_path: Path) -> None:
+    with rig("it-dog", watchdog_s=0.3, in_process_robot=False) as r:
+        env = {
+            **os.environ,
+            "OMP_NUM_THREADS": "1",
+            "GAITPREF_BRIDGE_SIM_ROBOT_ID": "it-dog",
+            "GAITPREF_BRIDGE_SIM_CONNECT": json.dumps([r.endpoint]),
+            "GAITPREF_BRIDGE_SIM_REAL_TIME_FACTOR": "1.0",
+        }
+        log = (tmp_path / "sim_robot.log").open("wb")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.robot_bridge.sim_robot"],
+            cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+        )
+        try:
+            _wait(lambda: r.bridge.robot_model_id is not None and r.bridge.robot_alive, 60.0,
+                  "robot process")
+            cmd = command_from_released(a_star, trial_id="dog-1", n_steps=200)
+            r.client.send_gait(cmd)
+            r.client.wait_state("dog-1", "accepted", timeout_s=10)
+            r.client.control("start", "dog-1")
+            r.client.wait_state("dog-1", "running", timeout_s=10)
+            time.sleep(0.5)
+            os.kill(proc.pid, signal.SIGSTOP)  # the controller hangs: telemetry stops
+            t_stop = time.monotonic()
+            summary = r.client.wait_summary("dog-1", timeout_s=5)
+            waited = time.monotonic() - t_stop
+            assert summary.outcome == "watchdog" and not summary.walked
+            assert "telemetry stopped" in summary.reason
+            assert waited + 0.05 >= 0.3 and waited < 1.5
+            aborted = r.client.wait_state("dog-1", "aborted")
+            assert "telemetry" in aborted.reason
+        finally:
+            proc.kill()  # SIGKILL works on a stopped process
+            proc.wait(timeout=10)
+            log.close()
+
+
+def test_gait_for_another_model_is_refused_with_a_reason(a_star: dict[str, Any]) -> None:
+    with rig("it-model") as r:
+        cmd = command_from_released(a_star, trial_id="model-1", model_id="amber3m_sf-0000")
+        verdict = r.client.run_trial(cmd)
+        assert isinstance(verdict, TrialState) and verdict.state == "refused"
+        assert "model id" in verdict.reason and "amber3m_sf-0000" in verdict.reason
+        err = r.client.wait_for(
+            lambda: next((e for e in r.client.errors if e.trial_id == "model-1"), None), 5
+        )
+        assert err.source == "bridge" and err.key_expr.endswith("/gait")
+        assert r.robot is not None and r.robot.trials_run == 0
+
+
+def test_malformed_messages_on_every_key_are_rejected_and_the_bridge_survives(
+    a_star: dict[str, Any],
+) -> None:
+    with rig("it-junk") as r:
+        junk: dict[str, list[bytes]] = {
+            keys.GAIT_LEAF: [b"not json", b'{"schema_name": "gaitpref.gait_command"}'],
+            keys.CONTROL_LEAF: [b"\xff\xfe", b'{"command": "dance"}'],
+            keys.ROBOT_TELEMETRY_LEAF: [b"GPTM\x01", encode_telemetry_garbage()],
+            keys.ROBOT_STATUS_LEAF: [b"[]", b'{"schema_name": "gaitpref.robot_status"}'],
+            keys.ROBOT_GAIT_LEAF: [b"{", b'{"trial_id": 5}'],
+            keys.ROBOT_CONTROL_LEAF: [b"", b'{"command": "start", "extra": 1}'],
+        }
+        for leaf, payloads in junk.items():
+            for p in payloads:
+                r.client.put_raw(leaf, p)
+        expected = sum(len(p) for p in junk.values())
+        r.client.wait_for(lambda: True if len(r.client.errors) >= expected else None, 10)
+        by_key: dict[str, int] = {}
+        for e in r.client.errors:
+            assert e.reason, e
+            by_key[e.key_expr.split("it-junk/", 1)[1]] = by_key.get(
+                e.key_expr.split("it-junk/", 1)[1], 0) + 1
+        assert by_key == {leaf: len(p) for leaf, p in junk.items()}
+        sources = {e.key_expr.split("it-junk/", 1)[1]: e.source for e in r.client.errors}
+        assert sources[keys.ROBOT_GAIT_LEAF] == "robot" and sources[keys.GAIT_LEAF] == "bridge"
+        # still serving: a real trial runs to completion afterwards
+        summary = r.client.run_trial(command_from_released(a_star, trial_id="after", n_steps=2))
+        assert isinstance(summary, TrialSummary) and summary.walked
+
+
+def encode_telemetry_garbage() -> bytes:
+    """A well-formed header announcing more frames than the payload holds."""
+    from shared.schemas.bridge import TelemetryBatch
+
+    n = 3
+    batch = TelemetryBatch(
+        trial_id="x", seq0=0, t_s=np.zeros(n), q=np.zeros((n, 7)), v=np.zeros((n, 7)),
+        u_nm=np.zeros((n, 4), np.float32), tau=np.zeros(n, np.float32),
+        belt_mps=np.zeros(n, np.float32), push_n=np.zeros(n, np.float32),
+        stance=np.zeros(n, np.uint8), events=np.zeros(n, np.uint8),
+    )
+    return encode_telemetry(batch)[:-10]
+
+
+def test_liveliness_tokens_announce_robot_and_bridge() -> None:
+    with rig("it-alive") as r:
+        replies = r.session.liveliness().get(
+            keys.robot_key("it-alive", "alive/robot").rsplit("/", 1)[0] + "/**", timeout=2.0
+        )
+        found = sorted(str(rep.ok.key_expr) for rep in replies if rep.ok is not None)
+        assert found == [
+            keys.robot_key("it-alive", keys.ALIVE_BRIDGE_LEAF),
+            keys.robot_key("it-alive", keys.ALIVE_ROBOT_LEAF),
+        ]
