@@ -71,6 +71,9 @@ class Trial:
     last_frame_at: float | None = None
     log: TelemetryLog = field(init=False)
     summary: TrialSummary | None = None
+    #: The controller's end status ``(outcome, reason, frames_sent, when)``, kept until the
+    #: last telemetry frames (which may travel behind it) have arrived.
+    ending: tuple[TrialOutcome, str, int, float] | None = None
 
     def __post_init__(self) -> None:
         self.log = TelemetryLog(trial_id=self.command.trial_id)
@@ -286,6 +289,8 @@ class Bridge:
                 return
             trial.log.add(batch)
             trial.last_frame_at = self.clock()
+            if trial.ending is not None and trial.log.next_seq >= trial.ending[2]:
+                self._finish(trial, trial.ending[0], trial.ending[1])
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         payload = _payload(sample)
@@ -309,7 +314,10 @@ class Bridge:
                     trial.started_at = self.clock()
                 self._state(trial.command.trial_id, "running")
             elif status.state in _END_STATES and trial.state in ("accepted", "running"):
-                self._finish(trial, _END_STATES[status.state], status.reason)
+                outcome = _END_STATES[status.state]
+                trial.ending = (outcome, status.reason, status.frames_sent, self.clock())
+                if trial.log.next_seq >= status.frames_sent:
+                    self._finish(trial, outcome, status.reason)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         import zenoh
@@ -352,6 +360,12 @@ class Bridge:
                 if trial.state not in ("accepted", "running"):
                     continue
                 now = self.clock()
+                if trial.ending is not None:
+                    outcome, reason, frames_sent, when = trial.ending
+                    if now - when > self.settings.end_grace_s:
+                        trial.log.frames_lost += max(0, frames_sent - trial.log.next_seq)
+                        self._finish(trial, outcome, reason)
+                    continue
                 if trial.last_frame_at is None:
                     if now - trial.started_at > self.settings.start_timeout_s:
                         self._abort(

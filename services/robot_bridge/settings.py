@@ -1,5 +1,9 @@
 """Settings of the robot bridge and of the simulated robot (pydantic-settings).
 
+Topology: the bridge is a zenoh *router* listening on explicit endpoints; the robot-side
+controller (real or simulated) and the learner join it as *clients* (``connect``), so every
+message between them is routed by the bridge's session.
+
 Environment variables: ``GAITPREF_BRIDGE_*`` for :class:`BridgeSettings` and
 ``GAITPREF_BRIDGE_SIM_*`` for :class:`SimRobotSettings` (lists as JSON, e.g.
 ``GAITPREF_BRIDGE_LISTEN='["tcp/127.0.0.1:7447"]'``). Endpoints are explicit; multicast scouting
@@ -47,7 +51,8 @@ class BridgeSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="GAITPREF_BRIDGE_", extra="forbid")
 
     robot_id: RobotId = "amber3m-sim"
-    mode: Literal["peer", "client", "router"] = "peer"
+    #: A router, so the controller and the learner (clients) reach each other through it.
+    mode: Literal["peer", "client", "router"] = "router"
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = False
@@ -55,6 +60,8 @@ class BridgeSettings(BaseSettings):
     watchdog_timeout_s: Annotated[float, Field(gt=0, le=60)] = 0.5
     #: Abort a started trial whose first telemetry frame does not arrive within this time [s].
     start_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    #: After the controller's end status, wait this long for telemetry still in flight [s].
+    end_grace_s: Annotated[float, Field(gt=0, le=10)] = 0.5
     watchdog_period_s: Annotated[float, Field(gt=0, le=1)] = 0.01
     #: The robot's model id; None = learn it from the robot (``robot/info``, status messages).
     robot_model_id: str | None = None
@@ -76,7 +83,7 @@ class SimRobotSettings(BaseSettings):
     )
 
     robot_id: RobotId = "amber3m-sim"
-    mode: Literal["peer", "client", "router"] = "peer"
+    mode: Literal["peer", "client", "router"] = "client"
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     multicast_scouting: bool = False

@@ -94,7 +94,8 @@ def rig(
             )
             robot_session = stack.enter_context(open_session(robot_settings.zenoh))
             robot = stack.enter_context(SimRobot(robot_session, robot_settings))
-        learner_session = stack.enter_context(open_session(ZenohSettings(mode="client", connect=[endpoint])))
+        learner = ZenohSettings(mode="client", connect=[endpoint])
+        learner_session = stack.enter_context(open_session(learner))
         client = stack.enter_context(RobotClient(learner_session, robot_id))
         if in_process_robot:
             _wait(lambda: bridge.robot_model_id is not None, 10.0, "robot model id")
