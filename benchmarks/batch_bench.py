@@ -5,9 +5,10 @@ subprocesses, then in one run:
 
 1. solves the same 8 grid gaits with 1 worker process, then (cache flushed) with 2: speedup of
    the batch wall time (warm starts off in both, so each solve is the same work);
-2. sends 40 requests for cached gaits through the workers (client-side lookup off): the
-   submit-to-result latency minus the time spent inside the task is the queue overhead
-   (publish, broker round trip, JSON (de)serialization, result store and notification);
+2. sends 40 requests for cached gaits through a worker one at a time (client-side lookup off):
+   the submit-to-result latency of a task that does no solve is the per-task queue overhead
+   (publish, broker round trip, the worker's cache GET, JSON (de)serialization, result store and
+   notification); then the same 40 as one batch (overhead per task when pipelined);
 3. serves 40 cached gaits from the client-side lookup (``submit_batch`` of a cached action).
 
 Usage::
@@ -173,6 +174,13 @@ def main() -> None:
                 out = submit_batch([a], app=app, use_cache=False).results(timeout_s=30)[0]
                 overhead.append(time.perf_counter() - t0)
                 assert out.task_id is not None
+            # The same path pipelined: one batch of no-solve tasks, wall time per task.
+            t0 = time.perf_counter()
+            n_amort = args.latency_samples
+            submit_batch(
+                [cached[i % len(cached)] for i in range(n_amort)], app=app, use_cache=False
+            ).results(timeout_s=60)
+            amortized = (time.perf_counter() - t0) / n_amort
             hits: list[float] = []
             for i in range(args.latency_samples):
                 a = cached[i % len(cached)]
@@ -184,6 +192,7 @@ def main() -> None:
             stop(worker)
         figures.update(
             queue_overhead_median_ms=1e3 * median(overhead),
+            queue_overhead_batched_ms=1e3 * amortized,
             cache_hit_median_ms=1e3 * median(hits),
             solve_median_s=median(solve_times),
         )
@@ -196,6 +205,8 @@ def main() -> None:
         print(f"{'median solve time [s]':<44}{median(solve_times):>12.3f}{'':>12}")
         print(f"{'per-task queue overhead, median [ms]':<44}"
               f"{1e3 * median(overhead):>12.1f}{'<= 10':>12}")
+        print(f"{'  same, pipelined in one batch, per task [ms]':<44}"
+              f"{1e3 * amortized:>12.1f}{'':>12}")
         print(f"{'cache-hit latency (client lookup), median [ms]':<44}"
               f"{1e3 * median(hits):>12.1f}{'<= 50':>12}")
         print(f"{'throughput per core [gaits/h] (n_nodes=' + str(args.n_nodes) + ')':<44}"

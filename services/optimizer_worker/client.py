@@ -105,13 +105,21 @@ class _Backoff:
                 delay = min(2.0, delay * 2)
 
 
+_CLIENTS: dict[str, redis.Redis] = {}
+
+
 def _redis(url: str, settings: WorkerSettings) -> redis.Redis:
-    return redis.Redis.from_url(
-        url,
-        socket_timeout=5.0,
-        socket_connect_timeout=2.0,
-        **settings.redis_client_kwargs(url),
-    )
+    """A Redis client for ``url``, shared by the batches of this process (its pool reconnects)."""
+    client = _CLIENTS.get(url)
+    if client is None:
+        client = redis.Redis.from_url(
+            url,
+            socket_timeout=5.0,
+            socket_connect_timeout=2.0,
+            **settings.redis_client_kwargs(url),
+        )
+        _CLIENTS[url] = client
+    return client
 
 
 class BatchHandle:
@@ -417,7 +425,9 @@ def submit_batch(
         hits = backoff(lambda: cache.get_many(keys))
         for i, hit in enumerate(hits):
             if hit is not None:
-                result = hit.model_copy(update={"cache_hit": True, "request_id": str(i)})
+                result = hit.model_copy(
+                    update={"cache_hit": True, "request_id": str(i), "warm_start": None}
+                )
                 done[i] = GaitOutcome(i, tuple(requests[i].action), None, result)
 
     task = app.tasks[SOLVE_TASK_NAME]

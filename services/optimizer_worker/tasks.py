@@ -174,6 +174,10 @@ def run_solve(task: Task, payload: Any, settings: WorkerSettings) -> dict[str, A
     if warm_start_id is not None:
         _check_warm_start_id(warm_start_id, namespace=key.namespace)
     try:
+        hit = cache.get(key)
+        if hit is not None:  # the common fast path: no lock, no neighbour search
+            cache.record_hit(key)
+            return _reply(hit, cache_hit=True, request=request)
         if warm_start_id is None:
             near = cache.nearest(
                 model_id,
@@ -215,10 +219,16 @@ def run_solve(task: Task, payload: Any, settings: WorkerSettings) -> dict[str, A
             countdown=min(10.0, settings.transient_backoff_s * 2 ** min(retries, 8)),
             max_retries=settings.transient_max_retries,
         ) from None
-    result = outcome.result.model_copy(
-        update={"cache_hit": outcome.cache_hit, "request_id": request.request_id}
+    return _reply(outcome.result, cache_hit=outcome.cache_hit, request=request)
+
+
+def _reply(result: GaitResult, *, cache_hit: bool, request: GaitRequest) -> dict[str, Any]:
+    """The task's result: the gait without its warm-start blob (ids, not blobs: the solution
+    stays in the cache, under the id :meth:`GaitCache.key` gives)."""
+    out = result.model_copy(
+        update={"cache_hit": cache_hit, "request_id": request.request_id, "warm_start": None}
     )
-    return result.model_dump(mode="json")
+    return out.model_dump(mode="json")
 
 
 def register(app: Celery, settings: WorkerSettings) -> None:
