@@ -89,23 +89,21 @@ def test_batch_of_four_in_submission_order_then_served_from_cache(
     assert sorted(i for i, _, _ in progress) == [0, 1, 2, 3]
     assert [d for _, d, _ in progress] == [1, 2, 3, 4]
     assert solve_counts(cache, actions) == [1, 1, 1, 1]
+    assert all(o.success for o in results), [o.result.status for o in results if o.result]
     # Two workers, four gaits: the last two start after a neighbour is cached -> warm starts.
-    if all(o.success for o in results):
-        assert any(o.result is not None and o.result.warm_start_id for o in results)
+    assert sum(1 for o in results if o.result is not None and o.result.warm_start_id) >= 2
 
     # The same actions again, through the workers (client-side lookup off) and the client.
-    again = submit_batch([actions[0], actions[2], actions[0]], app=app, use_cache=False)
-    via_workers = again.results(timeout_s=60)
+    via_workers = submit_batch(
+        [actions[0], actions[2], actions[0]], app=app, use_cache=False
+    ).results(timeout_s=60)
+    assert [o.cache_hit for o in via_workers] == [True, True, True]
+    assert all(o.task_id is not None for o in via_workers)
     direct = submit_batch([actions[1]], app=app).results(timeout_s=5)
-    expected_hits = [results[0].success, results[2].success, results[0].success]
-    assert [o.cache_hit for o in via_workers] == expected_hits
-    assert direct[0].cache_hit == results[1].success
-    assert direct[0].task_id is None or not results[1].success
-    successes = [int(o.success) for o in results]
-    # Failures are not cached: each failed action was solved once more.
-    assert solve_counts(cache, actions) == [
-        1 + 2 * (1 - successes[0]), 2 - successes[1], 2 - successes[2], 1
-    ]
+    assert direct[0].cache_hit and direct[0].task_id is None
+    assert direct[0].result is not None and results[1].result is not None
+    assert direct[0].result.alpha == results[1].result.alpha
+    assert solve_counts(cache, actions) == [1, 1, 1, 1]
 
 
 def test_malformed_payload_is_rejected_once_naming_the_field(
