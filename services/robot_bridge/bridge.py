@@ -117,7 +117,7 @@ class Bridge:
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self) -> Bridge:
         s, k = self.session, self.key
-        self._pub_robot_gait = reliable_publisher(s, k[keys.ROBOT_GAIT_LEAF])
+        self._pub_robot_gait = reliable_publisher(s, k[keys.ROBOT_GAIT_LEAF], command=True)
         self._pub_robot_ctl = reliable_publisher(s, k[keys.ROBOT_CONTROL_LEAF], urgent=True)
         self._pub_state = reliable_publisher(s, k[keys.TRIAL_STATE_LEAF])
         self._pub_summary = reliable_publisher(s, k[keys.TRIAL_SUMMARY_LEAF])

@@ -49,7 +49,7 @@ class RobotClient:
 
     def start(self) -> RobotClient:
         s, k = self.session, self.key
-        self._pub_gait = reliable_publisher(s, k[keys.GAIT_LEAF])
+        self._pub_gait = reliable_publisher(s, k[keys.GAIT_LEAF], command=True)
         self._pub_ctl = reliable_publisher(s, k[keys.CONTROL_LEAF], urgent=True)
         self._entities += [self._pub_gait, self._pub_ctl]
         for leaf, model, store in (

@@ -30,6 +30,7 @@ from typing import Annotated, Literal
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from services.optimizer_worker import bezier
 from shared.errors import InputError
@@ -54,6 +55,18 @@ from shared.schemas.bridge import EVENT_END, EVENT_FALL, EVENT_STEP, GaitCommand
 FloatArray = npt.NDArray[np.float64]
 
 RIGHT, LEFT = 0, 1
+
+
+def _solve(A: FloatArray, b: FloatArray) -> FloatArray:
+    """``A^-1 b`` by LAPACK ``dgesv`` (a quarter of ``numpy.linalg.solve``'s overhead at 9x9).
+
+    Raises:
+        numpy.linalg.LinAlgError: if ``A`` is singular.
+    """
+    _, _, x, info = _dgesv(A, b)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular system (dgesv info {info})")
+    return np.asarray(x, dtype=np.float64)
 
 
 class SimOptions(BaseModel):
@@ -312,7 +325,7 @@ class AmberSim:
         v_err = kin.J @ s.v + np.array([s.belt_mps, 0.0])
         R[NV:, 5] = -2.0 * wb * v_err - wb * wb * (kin.p - s.contact_xz)
         R[NV, 5] -= belt_acc_mps2
-        return np.asarray(np.linalg.solve(K, R), dtype=np.float64)
+        return _solve(K, R)
 
     def phase(self, q: FloatArray, stance: int) -> float:
         """Phase ``tau(q)`` of the loaded gait with ``stance`` in stance [-] (not clamped)."""
@@ -361,15 +374,15 @@ class AmberSim:
         A = Jy @ Au
         if g.mode == "io_linearization":
             rhs = -2.0 * g.epsilon * dy - g.epsilon**2 * y - Jy @ a0 - dJv
-            u = np.linalg.solve(A, rhs)
+            u = _solve(A, rhs)
         else:
             u = np.zeros(4)
             if g.feedforward:
-                u = np.linalg.solve(A, -Jy @ a0 - dJv)
+                u = _solve(A, -Jy @ a0 - dJv)
             idx = self._maps[stance][0]
             for i, qi in enumerate(idx):
                 u[qi - 3] += -g.kp * y[i] - g.kd * dy[i]
-        return np.clip(u, -self.u_max, self.u_max)
+        return np.minimum(np.maximum(u, -self.u_max), self.u_max)
 
     def _push(self, t: float) -> float:
         assert self._gait is not None
@@ -468,7 +481,7 @@ class AmberSim:
             [-kin.drift[0] - 2.0 * wb * (float(Jx[0] @ s.v) + s.belt_mps)
              - wb * wb * (kin.p[0] - s.contact_xz[0]) - belt_acc],
         ])
-        sol = np.linalg.solve(K, rhs)
+        sol = _solve(K, rhs)
         self._friction(abs(float(sol[NV])), fz, self.dt_s / o.substeps)
         return np.asarray(sol[:NV])
 
@@ -509,7 +522,7 @@ class AmberSim:
         K[:NV, NV:] = -J.T
         K[NV:, :NV] = J
         rhs = np.concatenate([M @ s.v, [-s.belt_mps, 0.0][:rows]])
-        sol = np.linalg.solve(K, rhs)
+        sol = _solve(K, rhs)
         s.v, impulse = sol[:NV], sol[NV:]
         if rows == 2:
             if impulse[1] <= 0.0:

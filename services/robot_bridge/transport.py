@@ -39,20 +39,29 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     return zenoh.open(zenoh_config(settings))
 
 
-def reliable_publisher(session: zenoh.Session, key: str, *, urgent: bool = False) -> Any:
+def reliable_publisher(
+    session: zenoh.Session, key: str, *, urgent: bool = False, command: bool = False
+) -> Any:
     """Publisher for commands and state: reliable, congestion control BLOCK (never dropped).
 
-    ``urgent`` (trial control, emergency stop) adds real-time priority and express (no batching).
+    ``command`` (gait commands) sends express (not batched) at interactive-high priority;
+    ``urgent`` (trial control, emergency stop) sends express at real-time priority.
     """
     import zenoh
 
+    if urgent:
+        priority = zenoh.Priority.REAL_TIME
+    elif command:
+        priority = zenoh.Priority.INTERACTIVE_HIGH
+    else:
+        priority = zenoh.Priority.DATA
     return session.declare_publisher(
         key,
         encoding=zenoh.Encoding.APPLICATION_JSON,
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
-        priority=zenoh.Priority.REAL_TIME if urgent else zenoh.Priority.DATA,
-        express=urgent,
+        priority=priority,
+        express=urgent or command,
     )
 
 

@@ -1,0 +1,297 @@
+"""Robot-bridge benchmark: 1 kHz telemetry loss, gait-command latency, simulator speed.
+
+Three measurements on loopback (bridge = zenoh router on a free 127.0.0.1 port; the simulated
+robot, the learner and an independent probe are clients, each with its own session):
+
+1. Telemetry: one trial of ``--telemetry-s`` (default 60 s) of 1 kHz frames, paced in real time
+   (``--real-time-factor 1``); an independent listener and the bridge both count frames and
+   sequence gaps. Reports frames expected / received / lost and the achieved frame rate
+   (frames / wall time from the first to the last batch).
+2. Gait-command delivery latency: ``--commands`` (default 250) gait commands, learner -> bridge
+   -> robot key ``robot/gait``, timed at a probe subscribed beside the robot from the sender's
+   ``sent_at_unix_s`` (same host clock). Reports median, p99 and max.
+3. Simulator speed: a 10 s trial of the a* gait on the numerical core alone and through the
+   robot node at full speed (telemetry encoded and published); reports the real-time factor.
+
+The bridge and the robot run as their own processes (``python -m services.robot_bridge.bridge``
+and ``... .sim_robot``, configured by environment), as deployed; they are stopped by pid.
+
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bridge_bench.py`` (about 90 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+
+from services.robot_bridge.client import RobotClient  # noqa: E402
+from services.robot_bridge.gaits import command_from_released, load_released, reference_dir  # noqa: E402
+from services.robot_bridge.settings import ZenohSettings  # noqa: E402
+from services.robot_bridge.sim_core import AmberSim  # noqa: E402
+from services.robot_bridge.summary import TelemetryLog  # noqa: E402
+from services.robot_bridge.transport import open_session  # noqa: E402
+from shared import keys  # noqa: E402
+from shared.schemas.bridge import EVENT_END, GaitCommand, TrialSummary, decode_telemetry  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def spawn(endpoint: str, robot_id: str, real_time_factor: float) -> list[subprocess.Popen[bytes]]:
+    """The bridge (router, listening) and the simulated robot (client), each its own process."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    bridge_env = {**env, "GAITPREF_BRIDGE_ROBOT_ID": robot_id,
+                  "GAITPREF_BRIDGE_LISTEN": json.dumps([endpoint])}
+    robot_env = {**env, "GAITPREF_BRIDGE_SIM_ROBOT_ID": robot_id,
+                 "GAITPREF_BRIDGE_SIM_CONNECT": json.dumps([endpoint]),
+                 "GAITPREF_BRIDGE_SIM_REAL_TIME_FACTOR": str(real_time_factor)}
+    out = []
+    for module, e in (("services.robot_bridge.bridge", bridge_env),
+                      ("services.robot_bridge.sim_robot", robot_env)):
+        out.append(subprocess.Popen([sys.executable, "-m", module], cwd=REPO_ROOT, env=e,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        if module.endswith("bridge"):
+            wait_port(endpoint)
+    return out
+
+
+def wait_port(endpoint: str, timeout_s: float = 60.0) -> None:
+    """Block until something listens on ``tcp/host:port``."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex((host, int(port))) == 0:
+                return
+        time.sleep(0.05)
+    raise SystemExit(f"nothing listens on {endpoint} after {timeout_s} s")
+
+
+def stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    """SIGINT each process by pid (clean shutdown), SIGKILL if it lingers."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+
+
+def wait_alive(session: Any, robot_id: str, timeout_s: float = 60.0) -> None:
+    """Block until both liveliness tokens (bridge and robot) are visible."""
+    want = {keys.robot_key(robot_id, keys.ALIVE_ROBOT_LEAF),
+            keys.robot_key(robot_id, keys.ALIVE_BRIDGE_LEAF)}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        replies = session.liveliness().get(f"{keys.ROBOTS_PREFIX}/{robot_id}/alive/*",
+                                           timeout=1.0)
+        got = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+        if want <= got:
+            time.sleep(1.0)  # the bridge learns the robot's model id from robot/info
+            return
+        time.sleep(0.2)
+    raise SystemExit(f"bridge or robot did not come up within {timeout_s} s")
+
+
+def percentile(xs: list[float], p: float) -> float:
+    return float(np.percentile(np.asarray(xs), p))
+
+
+def bench_sim_speed(cmd: GaitCommand, trial_s: float) -> dict[str, float]:
+    """Real-time factor of the numerical core alone (after a 0.5 s warm-up trial)."""
+    warm = AmberSim()
+    warm.load(cmd.model_copy(update={"n_steps": None, "duration_s": 0.5}))
+    while not warm.step().events & EVENT_END:
+        pass
+    sim = AmberSim()
+    sim.load(cmd.model_copy(update={"n_steps": None, "duration_s": trial_s}))
+    t0 = time.perf_counter()
+    while not sim.step().events & EVENT_END:
+        pass
+    wall = time.perf_counter() - t0
+    assert sim.state is not None
+    return {"sim_s": sim.state.t_s, "wall_s": wall, "x_real_time": sim.state.t_s / wall,
+            "fell": float(sim.state.fallen)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--telemetry-s", type=float, default=60.0)
+    ap.add_argument("--real-time-factor", type=float, default=1.0)
+    ap.add_argument("--commands", type=int, default=250)
+    ap.add_argument("--command-period-s", type=float, default=0.02)
+    ap.add_argument("--sim-trial-s", type=float, default=10.0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = ap.parse_args(argv)
+
+    ref = reference_dir(REPO_ROOT) / "icra2021" / "amber_p.json"
+    a_star = command_from_released(load_released(ref, 19), trial_id="bench", n_steps=None,
+                                   duration_s=args.telemetry_s)
+    figures: dict[str, Any] = {}
+
+    # ---- 3. simulator speed (numerical core alone) ------------------------------------------
+    core = bench_sim_speed(a_star, args.sim_trial_s)
+    figures["sim_core"] = core
+    print(f"sim core: {core['sim_s']:.1f} s simulated in {core['wall_s']:.2f} s wall = "
+          f"{core['x_real_time']:.1f}x real time")
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client_cfg = ZenohSettings(mode="client", connect=[endpoint])
+    procs = spawn(endpoint, "bench", args.real_time_factor)
+    try:
+        with open_session(client_cfg) as s_learner, open_session(client_cfg) as s_probe, \
+                RobotClient(s_learner, "bench") as client:
+            wait_alive(s_probe, "bench")
+
+            # ---- 1. telemetry ---------------------------------------------------------------
+            listener = TelemetryLog(trial_id="bench")
+            arrivals: list[float] = []
+            lock = threading.Lock()
+
+            def on_batch(sample: Any) -> None:
+                batch = decode_telemetry(sample.payload.to_bytes())
+                with lock:
+                    listener.add(batch)
+                    arrivals.append(time.monotonic())
+
+            sub = s_probe.declare_subscriber(
+                keys.robot_key("bench", keys.ROBOT_TELEMETRY_LEAF), on_batch
+            )
+            time.sleep(0.3)
+            summary = client.run_trial(a_star, timeout_s=args.telemetry_s * 2 + 60)
+            time.sleep(0.2)
+            sub.undeclare()
+            assert isinstance(summary, TrialSummary), summary
+            expected = round(args.telemetry_s * 1000)
+            span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
+            t_frames = np.asarray(listener.concat("t_s"))
+            first_batch = listener.batches[0].n if listener.batches else 0
+            tel = {
+                "frames_expected": expected,
+                "listener_received": listener.frames_received,
+                "listener_lost": listener.frames_lost + max(0, expected - listener.next_seq),
+                "bridge_received": summary.frames_received,
+                "bridge_lost": summary.frames_lost,
+                "wall_span_s": span,
+                "frame_rate_hz": (listener.frames_received - first_batch) / span,
+                "frame_spacing_max_ms": float(np.max(np.diff(t_frames)) * 1e3),
+                "walked": summary.walked,
+                "steps": summary.steps_taken,
+            }
+            figures["telemetry"] = tel
+            print(f"telemetry: {tel['listener_received']}/{expected} frames at the listener, "
+                  f"{tel['listener_lost']} lost; bridge {tel['bridge_received']} received, "
+                  f"{tel['bridge_lost']} lost; {tel['frame_rate_hz']:.1f} frames/s over "
+                  f"{span:.2f} s wall; trial walked={summary.walked} "
+                  f"({summary.steps_taken} steps)")
+
+            # ---- 2. gait-command latency ----------------------------------------------------
+            latencies: list[float] = []
+            one_hop: list[float] = []
+
+            def timer(store: list[float]) -> Any:
+                def on_gait(sample: Any) -> None:
+                    now = time.time()
+                    cmd = GaitCommand.model_validate_json(sample.payload.to_bytes())
+                    if cmd.sent_at_unix_s is not None:
+                        with lock:
+                            store.append(now - cmd.sent_at_unix_s)
+
+                return on_gait
+
+            probe = s_probe.declare_subscriber(
+                keys.robot_key("bench", keys.ROBOT_GAIT_LEAF), timer(latencies)
+            )
+            # the learner's own key, routed by the bridge's zenoh router without the bridge's
+            # Python handler: the transport's share of the latency
+            probe_hop = s_probe.declare_subscriber(
+                keys.robot_key("bench", keys.GAIT_LEAF), timer(one_hop)
+            )
+            time.sleep(0.3)
+            base = a_star.model_copy(update={"n_steps": 1, "duration_s": None})
+            for i in range(args.commands):
+                client.send_gait(base.model_copy(update={"trial_id": f"lat-{i}"}))
+                time.sleep(args.command_period_s)
+            deadline = time.monotonic() + 5
+            while len(latencies) < args.commands and time.monotonic() < deadline:
+                time.sleep(0.01)
+            probe.undeclare()
+            probe_hop.undeclare()
+            ms = sorted(x * 1e3 for x in latencies)
+            hop = sorted(x * 1e3 for x in one_hop)
+            lat = {
+                "commands_sent": args.commands,
+                "commands_delivered": len(ms),
+                "median_ms": statistics.median(ms),
+                "p99_ms": percentile(ms, 99),
+                "max_ms": ms[-1],
+                "router_only_median_ms": statistics.median(hop),
+                "router_only_p99_ms": percentile(hop, 99),
+            }
+            figures["gait_command_latency"] = lat
+            print(f"gait commands learner->bridge->robot: {lat['commands_delivered']}/"
+                  f"{args.commands} delivered; median {lat['median_ms']:.2f} ms, "
+                  f"p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
+                  f"(router hop alone: median {lat['router_only_median_ms']:.2f} ms, "
+                  f"p99 {lat['router_only_p99_ms']:.2f} ms)")
+    finally:
+        stop(procs)
+
+    # ---- 3b. simulator speed through the node (telemetry encoded + published) ---------------
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client_cfg = ZenohSettings(mode="client", connect=[endpoint])
+    procs = spawn(endpoint, "speed", 0.0)
+    try:
+        with open_session(client_cfg) as s_learner, RobotClient(s_learner, "speed") as client:
+            wait_alive(s_learner, "speed")
+            cmd = a_star.model_copy(update={"trial_id": "speed", "duration_s": args.sim_trial_s})
+            client.send_gait(cmd)
+            client.wait_state("speed", "accepted")
+            t0 = time.perf_counter()
+            client.control("start", "speed")
+            s = client.wait_summary("speed", timeout_s=120)
+            wall = time.perf_counter() - t0
+    finally:
+        stop(procs)
+    node = {"sim_s": s.duration_s, "wall_s": wall, "x_real_time": s.duration_s / wall,
+            "frames_lost": s.frames_lost}
+    figures["sim_node"] = node
+    print(f"sim robot node (1 kHz telemetry on, separate process): {s.duration_s:.1f} s "
+          f"simulated in {wall:.2f} s wall = {node['x_real_time']:.1f}x real time, "
+          f"{s.frames_lost} frames lost")
+
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=2))
+    ok = (
+        figures["telemetry"]["listener_lost"] == 0
+        and figures["telemetry"]["bridge_lost"] == 0
+        and figures["gait_command_latency"]["commands_delivered"] == args.commands
+        and figures["gait_command_latency"]["p99_ms"] <= 5.0
+    )
+    print("PASS" if ok else "FAIL", "(zero telemetry loss, all commands delivered, p99 <= 5 ms)")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
