@@ -48,11 +48,22 @@ class LearnerConfig(BaseModel):
         line_step_grid_units: spacing of isotropic line points [grid steps].
         snap_to_grid: snap isotropic line points to the grid.
         n_lines: lines through ``a*`` per iteration.
+        gradient_line: make the first line follow the posterior-mean gradient at ``a*``
+            (steepest ascent in grid-step units) instead of a random direction.
+        n_random_candidates: uniformly random grid actions added to ``S`` per iteration
+            (global exploration beyond the lines; 0 = the paper).
         line_anchor_lag: lines through ``a*_{i-lag}`` (1 = the paper; 2 = the original
             LineCoSpar with a buffer).
         best_rule: ``"mean"`` (argmax of the posterior mean over executed actions) or ``"lcb"``
             (argmax of mean - ``best_lcb_beta`` * sd).
         best_lcb_beta: uncertainty penalty of the ``"lcb"`` rule.
+        acquisition: ``"lines"`` (Thompson self-sparring over lines and executed actions) or
+            ``"random"`` (uniformly random distinct grid actions: a baseline).
+        batch_rule: ``"self_sparring"`` (every action of the batch is a Thompson argmax, the
+            paper) or ``"incumbent"`` (the batch holds ``a*`` and ``n - 1`` Thompson argmaxes
+            over ``S`` without ``a*``).
+        thompson_temperature: posterior draws use ``temperature * cov`` (1 = plain Thompson
+            sampling; < 1 exploits more).
         max_thompson_draws: cap on posterior draws per batch.
         failed_lose_to_walking: feedback policy, see :mod:`services.learner.feedback`.
         tie_weight: likelihood weight of a "no preference" (0 = recorded only).
@@ -75,10 +86,15 @@ class LearnerConfig(BaseModel):
     line_kind: Literal["paper", "isotropic"] = "isotropic"
     line_step_grid_units: Annotated[float, Field(gt=0.0)] = 0.5
     snap_to_grid: bool = True
-    n_lines: Annotated[int, Field(ge=1)] = 3
+    n_lines: Annotated[int, Field(ge=1)] = 5
+    gradient_line: bool = False
+    n_random_candidates: Annotated[int, Field(ge=0)] = 0
     line_anchor_lag: Annotated[int, Field(ge=1, le=2)] = 1
     best_rule: Literal["mean", "lcb"] = "mean"
     best_lcb_beta: Annotated[float, Field(ge=0.0)] = 1.0
+    acquisition: Literal["lines", "random"] = "lines"
+    batch_rule: Literal["self_sparring", "incumbent"] = "self_sparring"
+    thompson_temperature: Annotated[float, Field(gt=0.0)] = 0.2
     max_thompson_draws: Annotated[int, Field(ge=1)] = 50
     failed_lose_to_walking: bool = True
     tie_weight: Annotated[float, Field(ge=0.0)] = 0.0
@@ -113,7 +129,12 @@ class LearnerConfig(BaseModel):
             "line_kind": "paper",
             "snap_to_grid": False,
             "n_lines": 1,
+            "n_random_candidates": 0,
+            "gradient_line": False,
             "line_anchor_lag": 1,
+            "acquisition": "lines",
+            "batch_rule": "self_sparring",
+            "thompson_temperature": 1.0,
             "best_rule": "mean",
             "max_thompson_draws": 50,
         }

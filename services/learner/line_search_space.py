@@ -12,7 +12,8 @@ Two constructions are provided:
   discretization, elementwise), kept while inside the bounds and **not** snapped to the grid.
 * :func:`isotropic_line` -- ours: a direction uniform on the sphere in units of grid steps,
   points every ``step`` grid steps, optionally snapped to the grid and de-duplicated (so gaits
-  can be cached and re-used).
+  can be cached and re-used); :func:`grid_line` builds the same for a given direction (e.g.
+  the posterior-mean gradient at ``a*``).
 """
 
 from __future__ import annotations
@@ -86,8 +87,13 @@ def isotropic_line(
     *,
     step_grid_units: float = 0.5,
     snap: bool = True,
+    max_tries: int = 20,
 ) -> FloatArray:
     """A uniformly random line through ``best``, isotropic in units of grid steps.
+
+    From a corner or edge of the box many directions leave it at once in both senses; such a
+    direction is redrawn (up to ``max_tries`` times), so the line holds at least one point
+    besides ``best``.
 
     Args:
         space: the action space.
@@ -95,14 +101,46 @@ def isotropic_line(
         rng: random generator (draws ``d`` normals).
         step_grid_units: spacing of the points along the line, in grid steps (Euclidean).
         snap: snap the points to the grid and drop duplicates (``best`` stays first-class).
+        max_tries: direction draws before giving up (then only ``best`` is returned).
+
+    Returns:
+        ``(k, d)`` line points [raw units], including ``best`` (snapped if ``snap``).
+    """
+    pts = best[None, :]
+    for _ in range(max_tries):
+        u = rng.standard_normal(space.dim)
+        pts = grid_line(space, best, u, step_grid_units=step_grid_units, snap=snap)
+        if len(pts) >= 2:
+            break
+    return pts
+
+
+def grid_line(
+    space: ActionSpace,
+    best: FloatArray,
+    direction: FloatArray,
+    *,
+    step_grid_units: float = 0.5,
+    snap: bool = True,
+) -> FloatArray:
+    """The line through ``best`` along ``direction`` (given in units of grid steps).
+
+    Args:
+        space: the action space.
+        best: ``(d,)`` the anchor ``a*`` [raw units].
+        direction: ``(d,)`` non-zero direction in grid-step units (normalized here).
+        step_grid_units: spacing of the points along the line, in grid steps (Euclidean).
+        snap: snap the points to the grid and drop duplicates.
 
     Returns:
         ``(k, d)`` line points [raw units], including ``best`` (snapped if ``snap``).
     """
     if not step_grid_units > 0.0:
         raise InputError("step_grid_units", f"is {step_grid_units}", "pass a positive spacing")
-    u = rng.standard_normal(space.dim)
-    u /= np.linalg.norm(u)
+    norm = float(np.linalg.norm(direction))
+    if not np.isfinite(norm) or norm == 0.0:
+        raise InputError("direction", f"is {direction}", "pass a non-zero finite direction")
+    u = np.asarray(direction, dtype=float) / norm
     step = step_grid_units * u * space.discretization
     pts = points_along(best, step, space.lower, space.upper, tol=1e-9)
     if not snap:

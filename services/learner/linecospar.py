@@ -29,7 +29,7 @@ from services.learner.feedback import FeedbackPolicy, parse_feedback
 from services.learner.hyperparameters import HyperPrior, fit_hyperparameters
 from services.learner.kernels import SquaredExponentialARD
 from services.learner.likelihoods import make_link
-from services.learner.line_search_space import isotropic_line, paper_line
+from services.learner.line_search_space import grid_line, isotropic_line, paper_line
 from services.learner.preference_gp import Comparisons, LaplacePosterior, laplace_fit
 from services.learner.thompson import self_sparring_batch
 from shared.action_space import ActionSpace
@@ -182,10 +182,35 @@ class LineCoSparNLP:
                 return i
         return None
 
+    def _mean_gradient_grid_units(self, x: FloatArray) -> FloatArray:
+        """``(d,)`` gradient of the posterior mean at ``x``, per grid step of each parameter."""
+        post = self._posterior()
+        Ek = self._to_kernel(self._executed())
+        xk = self._to_kernel(x[None, :])[0]
+        ls = np.asarray(self._kernel.lengthscales, dtype=float)
+        kx = self._kernel(xk[None, :], Ek)[0]
+        # d mu / d xk = sum_i alpha_i k(x, x_i) (x_i - x) / l^2
+        g_k = ((Ek - xk) / ls**2).T @ (post.alpha * kx)
+        dk_draw = 1.0 / self.space.span if self.config.coordinates == "normalized" else 1.0
+        return np.asarray(g_k * dk_draw * self.space.discretization, dtype=float)
+
     def _lines(self, anchor: FloatArray) -> FloatArray:
         cfg = self.config
         parts = []
-        for _ in range(cfg.n_lines):
+        for k in range(cfg.n_lines):
+            if k == 0 and cfg.gradient_line and cfg.line_kind == "isotropic":
+                g = self._mean_gradient_grid_units(anchor)
+                if np.linalg.norm(g) > 0.0 and np.all(np.isfinite(g)):
+                    parts.append(
+                        grid_line(
+                            self.space,
+                            anchor,
+                            g,
+                            step_grid_units=cfg.line_step_grid_units,
+                            snap=cfg.snap_to_grid,
+                        )
+                    )
+                    continue
             if cfg.line_kind == "paper":
                 parts.append(paper_line(self.space, anchor, self._rng))
             else:
@@ -198,6 +223,8 @@ class LineCoSparNLP:
                         snap=cfg.snap_to_grid,
                     )
                 )
+        if cfg.n_random_candidates:
+            parts.append(self.space.random_grid_actions(self._rng, cfg.n_random_candidates))
         return np.concatenate(parts, axis=0)
 
     # ---- ask / tell ------------------------------------------------------------------------
@@ -212,7 +239,7 @@ class LineCoSparNLP:
 
     def _propose(self) -> list[FloatArray]:
         n = self.n_per_iteration
-        if not self._actions:
+        if not self._actions or self.config.acquisition == "random":
             pts = self.space.random_grid_actions(self._rng, n)
             return [np.asarray(p, dtype=float) for p in pts]
         post = self._posterior()
@@ -232,13 +259,29 @@ class LineCoSparNLP:
         Sk = self._to_kernel(S)
         Ek = self._to_kernel(E)
         K_es = self._kernel(Ek, Sk)
+        # S starts with E itself: the jitter is part of those points' prior covariance, so the
+        # posterior over S equals the paper's joint refit over V = E u L
+        K_es[:, : E.shape[0]] += self._kernel.jitter * np.eye(E.shape[0])
         K_ss = self._kernel.gram(Sk)
         mean, cov = post.predict(K_es, K_ss)
         assert cov is not None
+        cov = self.config.thompson_temperature * cov
         n_eff = min(n, S.shape[0])
-        idx = self_sparring_batch(
-            mean, cov, n_eff, self._rng, max_draws=self.config.max_thompson_draws
-        )
+        if self.config.batch_rule == "incumbent":
+            best = hist[-1]
+            others = np.array([i for i in range(S.shape[0]) if i != best])
+            sub = self_sparring_batch(
+                mean[others],
+                cov[np.ix_(others, others)],
+                n_eff - 1,
+                self._rng,
+                max_draws=self.config.max_thompson_draws,
+            )
+            idx = [best, *(int(others[i]) for i in sub)]
+        else:
+            idx = self_sparring_batch(
+                mean, cov, n_eff, self._rng, max_draws=self.config.max_thompson_draws
+            )
         return [np.asarray(S[i], dtype=float).copy() for i in idx]
 
     def tell(
