@@ -75,3 +75,49 @@ def robot_key(robot_id: str, leaf: str) -> str:
     if leaf not in ROBOT_LEAVES:
         raise InputError("leaf", f"{leaf!r} is unknown", f"use one of {ROBOT_LEAVES}")
     return f"{ROBOTS_PREFIX}/{robot_id}/{leaf}"
+
+
+# ---- zenoh + Redis: preference experiments (services/learner/experiment*.py, schemas in
+# shared/schemas/experiment.py) -------------------------------------------------------------
+EXPERIMENTS_PREFIX = f"{ZENOH_PREFIX}/experiments"
+
+#: service -> anyone: ``ExperimentState`` (JSON) on every change; also a queryable (current).
+EXPERIMENT_STATE_LEAF = "state"
+#: any client -> service: ``Preference`` (JSON), reliable, BLOCK.
+EXPERIMENT_PREFERENCE_LEAF = "preference"
+#: service -> clients: ``PreferenceAck`` (JSON), one per preference message.
+EXPERIMENT_ACK_LEAF = "ack"
+#: service -> anyone: ``ExperimentError`` (JSON) for every rejected message.
+EXPERIMENT_ERRORS_LEAF = "errors"
+
+EXPERIMENT_LEAVES = (
+    EXPERIMENT_STATE_LEAF,
+    EXPERIMENT_PREFERENCE_LEAF,
+    EXPERIMENT_ACK_LEAF,
+    EXPERIMENT_ERRORS_LEAF,
+)
+
+#: Redis: ``gaitpref:experiment:<id>`` = the ``ExperimentRecord`` JSON; ``...:<id>:log`` = a
+#: list of every received preference payload and rejection; ``gaitpref:experiments`` = the set
+#: of experiment ids.
+EXPERIMENT_RECORD_PREFIX = "gaitpref:experiment"
+EXPERIMENT_INDEX_KEY = "gaitpref:experiments"
+
+
+def experiment_key(experiment_id: str, leaf: str) -> str:
+    """Key expression ``gaitpref/experiments/<experiment_id>/<leaf>``.
+
+    Raises:
+        InputError: if ``experiment_id`` is not a single plain chunk or ``leaf`` is unknown.
+    """
+    from shared.errors import InputError
+
+    if not experiment_id or any(ch in experiment_id for ch in "/*$?# "):
+        raise InputError(
+            "experiment_id",
+            f"{experiment_id!r} is not a single key-expression chunk",
+            "use letters, digits, '.', '-' or '_' (e.g. 'amber-2026-01')",
+        )
+    if leaf not in EXPERIMENT_LEAVES:
+        raise InputError("leaf", f"{leaf!r} is unknown", f"use one of {EXPERIMENT_LEAVES}")
+    return f"{EXPERIMENTS_PREFIX}/{experiment_id}/{leaf}"

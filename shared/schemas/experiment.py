@@ -1,0 +1,356 @@
+"""Wire and storage schemas of a preference experiment (the learner's experiment service).
+
+Key expressions (all JSON, see :mod:`shared.keys`), for an experiment ``<id>``:
+
+* ``gaitpref/experiments/<id>/state`` -- service -> anyone: :class:`ExperimentState`, published
+  on every change (what is being solved or run, and, in phase ``awaiting_preference``, which
+  gaits to judge). The same key is a queryable: a ``get`` returns the current state.
+* ``gaitpref/experiments/<id>/preference`` -- any client -> service: :class:`Preference`.
+* ``gaitpref/experiments/<id>/ack`` -- service -> clients: :class:`PreferenceAck`, one per
+  preference message (accepted, duplicate or rejected with the field and the fix).
+* ``gaitpref/experiments/<id>/errors`` -- service -> anyone: :class:`ExperimentError` for every
+  rejected message.
+
+Gaits of one iteration are named by *slot*: ``A``, ``B``, ... in the order of the learner's
+batch (``A`` = batch index 0). A preference is a list of ``(winner, loser)`` slot pairs, or
+``no_preference``. Example (iteration 3, gait B preferred to gait A)::
+
+    {"schema_name": "gaitpref.preference", "schema_version": 1, "experiment_id": "exp1",
+     "iteration": 3, "pairs": [{"winner": "B", "loser": "A"}], "reason": "smoother",
+     "message_id": "3b1f..."}
+
+The service keeps one :class:`ExperimentRecord` per experiment in Redis (key
+``gaitpref:experiment:<id>``), rewritten atomically after every change: the learner's JSON state,
+every batch with the gait ids of its solves and the trial summaries, every preference and ``a*``
+after every iteration.
+"""
+
+from __future__ import annotations
+
+import string
+import uuid
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from shared.schemas.bridge import TrialSummary
+
+EXPERIMENT_SCHEMA_VERSION = 1
+
+#: One key-expression chunk: letters, digits, ``-``, ``_``, ``.``.
+ExperimentId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: ``A``, ``B``, ... (batch index 0, 1, ...).
+SlotLabel = Annotated[str, Field(pattern=r"^[A-Z]$")]
+MessageId = Annotated[str, Field(min_length=1, max_length=128)]
+Action = Annotated[list[float], Field(min_length=1, max_length=32)]
+
+SLOT_LABELS = string.ascii_uppercase
+
+
+def slot_label(index: int) -> str:
+    """``0 -> "A"``, ``1 -> "B"``, ... (at most 26 gaits per batch)."""
+    return SLOT_LABELS[index]
+
+
+def slot_index(label: str) -> int:
+    """``"A" -> 0``, ``"B" -> 1``, ..."""
+    return SLOT_LABELS.index(label)
+
+
+def _new_message_id() -> str:
+    return uuid.uuid4().hex
+
+
+# ---- messages ---------------------------------------------------------------------------------
+
+
+class PreferencePair(BaseModel):
+    """One comparison: the gait in slot ``winner`` was preferred to the gait in ``loser``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    winner: SlotLabel
+    loser: SlotLabel
+
+
+class Preference(BaseModel):
+    """client -> service: the operator's judgement of one iteration's gaits.
+
+    Exactly one of ``pairs`` (non-empty) or ``no_preference = true``. ``message_id`` identifies
+    the message: sending the same message again is acknowledged as a duplicate and changes
+    nothing.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.preference"] = "gaitpref.preference"
+    schema_version: Literal[1] = 1
+    experiment_id: ExperimentId
+    iteration: Annotated[int, Field(ge=0)]
+    pairs: list[PreferencePair] = Field(default_factory=list, max_length=325)
+    no_preference: bool = False
+    reason: Annotated[str, Field(max_length=2000)] = ""
+    operator: Annotated[str, Field(max_length=128)] = ""
+    message_id: MessageId = Field(default_factory=_new_message_id)
+    sent_at_unix_s: float | None = None
+
+    @model_validator(mode="after")
+    def _one_answer(self) -> Preference:
+        if self.no_preference and self.pairs:
+            raise ValueError(
+                "pairs and no_preference are both set: send either pairs or no_preference=true"
+            )
+        if not self.no_preference and not self.pairs:
+            raise ValueError(
+                "no answer: send pairs=[{winner, loser}, ...] or no_preference=true"
+            )
+        for k, p in enumerate(self.pairs):
+            if p.winner == p.loser:
+                raise ValueError(f"pairs[{k}] compares slot {p.winner} with itself")
+        return self
+
+
+class ExperimentError(BaseModel):
+    """service -> anyone: a rejected message; ``field`` is the offending field, ``fix`` what
+    to send instead."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.experiment_error"] = "gaitpref.experiment_error"
+    schema_version: Literal[1] = 1
+    experiment_id: str
+    key_expr: str
+    field: str
+    problem: str
+    fix: str
+    message_id: str | None = None
+    #: The first bytes of the offending payload (repr), for the log.
+    payload_excerpt: str = ""
+    t_unix_s: float
+
+
+class PreferenceAck(BaseModel):
+    """service -> clients: the answer to one :class:`Preference` message."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.preference_ack"] = "gaitpref.preference_ack"
+    schema_version: Literal[1] = 1
+    experiment_id: str
+    #: The message's id (None if the payload was unreadable).
+    message_id: str | None
+    iteration: int | None
+    accepted: bool
+    #: The same message was already applied (nothing changed).
+    duplicate: bool = False
+    error: ExperimentError | None = None
+    #: ``a*`` after this preference was told (accepted messages).
+    a_star: Action | None = None
+    t_unix_s: float
+
+
+SlotStatus = Literal[
+    "solving", "solve_failed", "ready", "running", "walked", "fell", "refused", "not_run"
+]
+ExperimentPhase = Literal[
+    "proposing", "solving", "running", "awaiting_preference", "finished", "stopped"
+]
+
+
+class SlotState(BaseModel):
+    """One gait of the current iteration, as shown to the operator."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    slot: SlotLabel
+    action: Action
+    status: SlotStatus
+    trial_id: str | None = None
+    gait_id: str | None = None
+    #: Why the solve failed, the bridge refused, or the trial did not walk.
+    reason: str = ""
+    steps_taken: int | None = None
+    mean_forward_velocity_mps: float | None = None
+    mcot: float | None = None
+
+
+class ExperimentState(BaseModel):
+    """service -> anyone: what the experiment is doing; in ``awaiting_preference`` the prompt.
+
+    ``judge`` lists the slots the operator compares (the gaits that walked); failed gaits are
+    handled by the learner's failed-gait policy and need no answer.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.experiment_state"] = "gaitpref.experiment_state"
+    schema_version: Literal[1] = 1
+    experiment_id: str
+    iteration: int
+    phase: ExperimentPhase
+    slots: list[SlotState]
+    judge: list[SlotLabel] = Field(default_factory=list)
+    #: Key expression to publish the :class:`Preference` on.
+    preference_key: str
+    iterations_done: int
+    max_iterations: int | None = None
+    a_star: Action | None = None
+    a_star_history: list[Action] = Field(default_factory=list)
+    message: str = ""
+    t_unix_s: float
+
+
+# ---- storage ----------------------------------------------------------------------------------
+
+
+class ExperimentConfig(BaseModel):
+    """How an experiment runs (stored with it; a resumed service keeps it)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    n_per_iteration: Annotated[int, Field(ge=2, le=26)] = 2
+    random_seed: int = 0
+    #: ``default`` = ours (:class:`LearnerConfig()`), ``paper`` = the paper's algorithm.
+    learner: Literal["default", "paper"] = "default"
+    robot_id: Annotated[str, Field(min_length=1, max_length=64)] = "amber3m-sim"
+    #: Steps of each trial on the robot.
+    trial_steps: Annotated[int, Field(ge=1, le=10000)] = 10
+    #: Stop after this many told iterations (None = run until stopped).
+    max_iterations: Annotated[int, Field(ge=1)] | None = None
+    #: Longest wait for one batch of solves [s]; unfinished solves count as failed.
+    solve_timeout_s: Annotated[float, Field(gt=0)] = 600.0
+    #: Longest wait for one trial's summary [s].
+    trial_timeout_s: Annotated[float, Field(gt=0)] = 300.0
+    #: Attempts of a trial whose bridge does not answer before it counts as not run.
+    trial_attempts: Annotated[int, Field(ge=1, le=10)] = 3
+    #: While the operator judges, pre-solve the learner's next batch for every possible answer
+    #: (single-winner answers and "no preference"; the unused ones are revoked), so the next
+    #: gaits come from the cache.
+    presolve_next: bool = False
+
+
+SolveStatus = Literal["pending", "solved", "failed"]
+IterationPhase = Literal["solving", "running", "awaiting_preference", "told"]
+
+
+class TrialRecord(BaseModel):
+    """One gait of one iteration: its solve and its trial."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    slot: SlotLabel
+    action: Action
+    #: Gait cache id of the solve (``GaitCache`` key), set once solved.
+    gait_id: str | None = None
+    solve_status: SolveStatus = "pending"
+    solve_message: str = ""
+    solve_wall_time_s: float | None = None
+    solve_cache_hit: bool | None = None
+    mcot_planned: float | None = None
+    trial_id: str | None = None
+    trial_attempts: int = 0
+    #: The bridge refused the gait (with the reason) or did not answer.
+    not_run_reason: str = ""
+    summary: TrialSummary | None = None
+
+    @property
+    def trial_done(self) -> bool:
+        """Nothing more to do for this gait in this iteration."""
+        return (
+            self.solve_status == "failed" or self.summary is not None or bool(self.not_run_reason)
+        )
+
+    @property
+    def walked(self) -> bool:
+        return self.summary is not None and self.summary.walked
+
+    @property
+    def status(self) -> SlotStatus:
+        if self.solve_status == "pending":
+            return "solving"
+        if self.solve_status == "failed":
+            return "solve_failed"
+        if self.summary is not None:
+            return "walked" if self.summary.walked else "fell"
+        if self.not_run_reason:
+            return "refused"
+        return "running" if self.trial_attempts else "ready"
+
+
+class ToldFeedback(BaseModel):
+    """What was told to the learner for one iteration (batch indices)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    prefs: list[tuple[int, int]]
+    failed: list[int]
+    ties: list[tuple[int, int]] | None
+    #: True when no operator answer was needed (fewer than two gaits walked).
+    automatic: bool
+
+
+class IterationRecord(BaseModel):
+    """One iteration: the learner's batch, its gaits and trials, the preference, ``a*``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    iteration: int
+    phase: IterationPhase = "solving"
+    trials: list[TrialRecord]
+    proposed_at_unix_s: float
+    awaiting_since_unix_s: float | None = None
+    told_at_unix_s: float | None = None
+    preference: Preference | None = None
+    told: ToldFeedback | None = None
+    #: ``a*`` after this iteration was told.
+    a_star: Action | None = None
+    #: Posterior mean utility of ``a*`` after this iteration.
+    a_star_mean: float | None = None
+
+    @property
+    def actions(self) -> list[list[float]]:
+        return [t.action for t in self.trials]
+
+
+class ExperimentRecord(BaseModel):
+    """Everything about one experiment, as stored in Redis."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.experiment_record"] = "gaitpref.experiment_record"
+    schema_version: Literal[1] = 1
+    experiment_id: ExperimentId
+    config: ExperimentConfig
+    #: Incremented by every write (optimistic concurrency in the store).
+    revision: int = 0
+    status: Literal["running", "finished", "stopped"] = "running"
+    created_at_unix_s: float
+    updated_at_unix_s: float
+    #: :meth:`LineCoSparNLP.state_dict` after the last change (includes the pending batch).
+    learner_state: dict[str, Any]
+    iterations: list[IterationRecord] = Field(default_factory=list)
+    #: ids of every applied :class:`Preference` message (duplicates are recognized).
+    applied_message_ids: list[str] = Field(default_factory=list)
+    #: Rejected preference messages so far.
+    rejected_messages: int = 0
+
+    @property
+    def current(self) -> IterationRecord | None:
+        return self.iterations[-1] if self.iterations else None
+
+    @property
+    def iterations_done(self) -> int:
+        return sum(1 for it in self.iterations if it.phase == "told")
+
+    @property
+    def a_star_history(self) -> list[list[float]]:
+        return [it.a_star for it in self.iterations if it.a_star is not None]
+
+
+JSON_SCHEMAS: tuple[type[BaseModel], ...] = (
+    Preference,
+    PreferenceAck,
+    ExperimentError,
+    ExperimentState,
+    ExperimentRecord,
+)
