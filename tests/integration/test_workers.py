@@ -127,6 +127,7 @@ def test_malformed_payload_is_rejected_once_naming_the_field(
         submit_batch([A_STAR, [0.44, 0.54, 0.076, -0.6, 0.9]], app=app)
 
 
+@pytest.mark.slow  # >= 24 s by design: kombu re-queues after the visibility timeout
 def test_sigkilled_worker_mid_solve_batch_completes_each_action_once(
     redis_factory: Callable[..., Any], worker_factory: Callable[..., Any]
 ) -> None:
