@@ -39,7 +39,11 @@ coefficient, ``eps`` = ``SolverOptions.epsilon``. Equalities hold to the solver'
 8. First point: ``p_R(q_0) = 0`` (stance toe at the origin), ``J_R v_0 = 0``, ``y_0 = 0``,
    ``yd_0 = 0``, ``theta_plus = c q_0``; the new swing toe lifts off: ``J_L,z(q_0) v_0 >= 0``.
 9. Last point (pre-impact ``x^- = x_{K-1}``): ``theta_minus = c q_{K-1}``; ``dth >= 0.05`` m;
-   ``p_L,z(q_{K-1}) = 0``; ``J_L,z v_{K-1} <= 0`` (moving down).
+   ``J_L,z v_{K-1} <= 0`` (moving down); the stance toe is back at the origin,
+   ``p_R(q_{K-1}) = 0`` (only its acceleration is constrained inside the step, as in FROST; this
+   terminal condition stops a coarse mesh from trading stance-toe drift for step length).
+   Implied, hence not imposed twice (a duplicate would make the Jacobian rank-deficient):
+   ``p_L,z(q_{K-1}) = 0`` follows from 8 and 11, ``J_R v_0 = 0`` from 10 and 11.
 10. Impact (plastic, left toe): ``D(q^-)(v^+ - v^-) - J_L(q^-)^T F = 0``, ``J_L(q^-) v^+ = 0``
     with ``v^+ = S v_0`` (so ``v_0 = S v^+``: the relabeled post-impact velocity); impulse
     ``F_z >= 0``, ``|F_x| <= mu F_z``.
@@ -57,9 +61,14 @@ coefficient, ``eps`` = ``SolverOptions.epsilon``. Equalities hold to the solver'
 Cost: mechanical cost of transport (paper Eq. MCOT), ``MCOT = int sum_i |u_i v_act,i| dt /
 (m g d)``, ``d = q_{K-1,x} - q_{0,x}``, with the quadrature of the scheme (Simpson weights
 ``h/6 [1, 4, 1]`` per interval, or trapezoidal) and the smooth absolute value
-``|x| ~ sqrt(x^2 + s^2) - s`` with ``s = 0.01`` W (exact at 0; overestimates nothing, under-
-estimates ``|x|`` by at most ``s``, i.e. < 0.3 % of the MCOT of a typical gait). Results report
-the MCOT with the exact absolute value.
+``|x| ~ sqrt(x^2 + s^2) - s`` with ``s = SMOOTH_ABS_W = 0.3`` W (exact at 0, never above
+``|x|``, below it by at most ``s``). Measured on the paper's a* (13 nodes, 8 cold seeds): with
+``s = 0.01`` W IPOPT needs 130-540 iterations (the near-kink curvature ``1/s`` of the power of a
+passive joint makes the Hessian strongly indefinite and the iterates crawl); with ``s = 0.3`` W
+36-78 iterations, and the *exact* MCOT of the solution is within 1 % of the best found with
+``s = 0.01`` W (0.0590 vs 0.0585); ``s = 1`` W costs 4.6 %. Slack variables for ``|x|`` (an
+L1 split ``x = s+ - s-``) were slower still (230-850 iterations). Results report the MCOT with
+the exact absolute value (``GaitNlp.evaluate``).
 """
 
 from __future__ import annotations
@@ -81,7 +90,7 @@ FloatArray = npt.NDArray[np.float64]
 
 N_ALPHA = 4 * (bezier.DEGREE + 1)
 #: Smoothing of |P| in the MCOT integrand [W].
-SMOOTH_ABS_W = float(__import__("os").environ.get("H1_S", "0.01"))
+SMOOTH_ABS_W = 0.3
 #: Minimum forward hip speed c v [m/s] and minimum phase range theta_minus - theta_plus [m].
 MIN_PHASE_RATE_MPS = 0.01
 MIN_PHASE_RANGE_M = 0.05
@@ -265,10 +274,8 @@ def manifold_configuration(
     lt = params.torso_length_m
     phi_t = pitch + rh
     phi_s = phi_t + rk
-    if isinstance(b, np.ndarray):
-        sin, cos = np.sin, np.cos
-    else:
-        sin, cos = ca.sin, ca.cos
+    sin: Any = np.sin if isinstance(b, np.ndarray) else ca.sin
+    cos: Any = np.cos if isinstance(b, np.ndarray) else ca.cos
     toe_x = -lt * sin(pitch) - l1 * sin(phi_t) - params.shin_length_m * sin(phi_s)
     toe_z = -lt * cos(pitch) - l1 * cos(phi_t) - params.shin_length_m * cos(phi_s)
     if isinstance(b, np.ndarray):
@@ -382,7 +389,7 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     qT, vT = pts[-1]["q"], pts[-1]["v"]
     y0, yd0, *_ = vc(q0, v0, pts[0]["a"], alpha, th_p, th_m)
     _, p_R0 = dyn.toe_pos(q0)
-    J_L0, J_R0 = dyn.toe_jac(q0)
+    J_L0, _ = dyn.toe_jac(q0)
     cons.add("stance_position_0", p_R0, 0.0, 0.0)
     cons.add("virtual_y_0", y0, 0.0, 0.0)
     cons.add("virtual_yd_0", yd0, 0.0, 0.0)
@@ -394,6 +401,7 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     J_LT, _ = dyn.toe_jac(qT)
     swing_vz = (J_LT @ vT)[1]
     cons.add("swing_down_T", swing_vz, -ca.inf, 0.0)
+    cons.add("stance_position_T", p_RT, 0.0, 0.0)
     cons.add("impact", dyn.impact_residual(qT, vT, S @ v0, F), 0.0, 0.0)
     cons.add("impulse_normal", F[1], 0.0, ca.inf)
     cons.add("impulse_friction", ca.vertcat(F[0] - mu * F[1], -F[0] - mu * F[1]), -ca.inf, 0.0)
@@ -486,6 +494,30 @@ class SeedGait:
     action: FloatArray
 
 
+#: The paper's released AMBER-P a* gait (ICRA 2021 data, ``visited_actions[19]``: Bezier
+#: coefficients converted with :func:`bezier.paper_to_project_alpha`, phase range ``pposition``,
+#: step time ``T_v1``): the default cold-start seed (an initial guess, never a result).
+PAPER_ASTAR_SEED = SeedGait(
+    alpha=bezier.paper_to_project_alpha(
+        [
+            [0.379344558121498, 0.3134149383758208, 0.11822515891655651,
+             0.07363849643644102, 0.25585086966217463, 0.4317398752245695],
+            [-0.5390909293389993, -0.4265287534149148, -0.2887399052833422,
+             -0.03592988150173854, -0.1747183326866669, -0.18685423620200495],
+            [-0.18538282631347025, -0.2136253429675038, -0.3292850144779579,
+             -0.6557708986546358, -0.7011255687654945, -0.5396119666957144],
+            [0.431226343232619, 0.63524204181871, 1.0706097560959251,
+             0.9228329797663686, 0.5569096311559386, 0.3783624903270727],
+        ]
+    ),
+    theta_plus=-0.17893825141427408,
+    theta_minus=0.15458531922781998,
+    step_time_s=0.74594419,
+    action=np.array([0.4398542862689513, 0.542470997444577, 0.07589026659652885,
+                     -0.6040205112515971, 0.31901713490754346]),
+)
+
+
 def load_paper_seeds(path: Path) -> list[SeedGait]:
     """The successfully solved released gaits of a paper JSON (``icra2021/amber_p.json``)."""
     data = json.loads(Path(path).read_text())
@@ -507,8 +539,12 @@ def load_paper_seeds(path: Path) -> list[SeedGait]:
     return seeds
 
 
-def guess_from_seed(nlp: GaitNlp, seed: SeedGait) -> FloatArray:
+def guess_from_seed(
+    nlp: GaitNlp, seed: SeedGait, *, step_time_s: float | None = None
+) -> FloatArray:
     """A decision vector from a seed gait on its zero-dynamics manifold.
+
+    ``step_time_s`` overrides the seed's step time (the path is retimed uniformly).
 
     The phase is taken linear in time, ``tau = t / T``; positions from
     :func:`manifold_configuration`, velocities and accelerations by differentiating it
@@ -517,7 +553,7 @@ def guess_from_seed(nlp: GaitNlp, seed: SeedGait) -> FloatArray:
     """
     lay = nlp.layout
     K = nlp.structure.n_points
-    T = seed.step_time_s
+    T = seed.step_time_s if step_time_s is None else float(step_time_s)
     taus = np.linspace(0.0, 1.0, K)
     eps = 1e-4
 

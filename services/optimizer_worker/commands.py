@@ -1,0 +1,90 @@
+"""``gaitpref solve``: solve one gait from the command line (a thin edge over the solver)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+from pydantic import ValidationError
+from rich.console import Console
+from rich.table import Table
+
+from shared.errors import InputError
+from shared.schemas.gait import GaitRequest, GaitResult, SolverOptions
+
+#: Exit status of a solve that did not converge (``services.cli.ExitStatus.SOLVE_FAILED``).
+EXIT_SOLVE_FAILED = 3
+
+
+def _summary(result: GaitResult, console: Console) -> None:
+    """Print a human summary of ``result`` (a rich table)."""
+    table = Table(title=f"gait solve: {'success' if result.success else 'FAILED'}")
+    table.add_column("quantity")
+    table.add_column("target", justify="right")
+    table.add_column("achieved", justify="right")
+    names = (
+        ("velocity [m/s]", 0),
+        ("clearance tau [-]", 1),
+        ("min clearance [m]", 2),
+        ("impact velocity [m/s]", 3),
+        ("step length [m]", 4),
+    )
+    achieved = result.essential.as_list()
+    for name, i in names:
+        table.add_row(name, f"{result.action[i]:.4f}", f"{achieved[i]:.4f}")
+    table.add_row("step time [s]", "", f"{result.step_time_s:.4f}")
+    table.add_row("MCOT [-]", "", f"{result.mcot:.4f}")
+    table.add_row("peak |u| [N m]", "", f"{result.peak_torque_nm:.2f}")
+    table.add_row("min normal force [N]", "", f"{result.min_normal_force_n:.2f}")
+    table.add_row("max friction ratio [-]", "", f"{result.max_friction_ratio:.3f}")
+    table.add_row("IPOPT status", "", result.status)
+    table.add_row("iterations", "", str(result.iterations))
+    table.add_row("wall time [s]", "", f"{result.wall_time_s:.3f}")
+    table.add_row("max violation", "", f"{result.max_violation:.2e}")
+    table.add_row("model id", "", result.model_id)
+    console.print(table)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the optimizer's commands (``solve``) to the ``gaitpref`` app."""
+
+    @app.command("solve")
+    def solve(
+        velocity: Annotated[float, typer.Option(help="average forward velocity [m/s]")] = 0.44,
+        clearance_tau: Annotated[
+            float, typer.Option(help="phase of the minimum swing-foot clearance [-]")
+        ] = 0.54,
+        clearance: Annotated[float, typer.Option(help="minimum swing-foot clearance [m]")] = 0.076,
+        impact_velocity: Annotated[
+            float, typer.Option(help="vertical swing-foot velocity at impact [m/s]")
+        ] = -0.6,
+        step_length: Annotated[float, typer.Option(help="step length [m]")] = 0.32,
+        json_output: Annotated[
+            bool, typer.Option("--json", help="print the full result as JSON")
+        ] = False,
+        nodes: Annotated[
+            int | None, typer.Option("--nodes", help="collocation mesh points (default: options)")
+        ] = None,
+    ) -> None:
+        """Solve one HZD gait for the five essential constraints and print it."""
+        from services.optimizer_worker.solver import solve_gait
+
+        try:
+            options = SolverOptions() if nodes is None else SolverOptions(n_nodes=nodes)
+        except ValidationError as exc:
+            raise InputError("--nodes", f"{nodes} is invalid ({exc.errors()[0]['msg']})",
+                             "pass an integer in [5, 200]") from exc
+        request = GaitRequest(
+            action=[velocity, clearance_tau, clearance, impact_velocity, step_length],
+            options=options,
+        )
+        result = solve_gait(request)
+        if json_output:
+            typer.echo(result.model_dump_json())
+        else:
+            _summary(result, Console())
+        if not result.success:
+            Console(stderr=True).print(
+                f"[bold red]solve failed:[/] {result.status}: {result.message}"
+            )
+            raise typer.Exit(EXIT_SOLVE_FAILED)

@@ -1,0 +1,389 @@
+"""Solve the HZD gait NLP with IPOPT: one :class:`GaitSolver` per process and option set.
+
+:class:`GaitSolver` builds the NLP of :mod:`services.optimizer_worker.collocation` once (for an
+:class:`AmberParams` and a :class:`SolverOptions`) and re-solves it for each action, the action
+and the essential-constraint half-widths entering as NLP parameters. :func:`solve_gait` is the
+task-facing edge: it validates a :class:`GaitRequest` and reuses a per-process solver.
+
+Starts:
+
+* cold: the nearest seed gait (by default the paper's released AMBER-P a* gait,
+  :data:`collocation.PAPER_ASTAR_SEED`) laid on its zero-dynamics manifold and retimed to
+  ``step_length / velocity`` of the action;
+* warm: a previous solution of the same NLP (primal, and duals when given), IPOPT's
+  ``warm_start_init_point`` with small bound pushes.
+
+IPOPT settings measured on this problem (see ``benchmarks/solve_bench.py``): the objective is
+scaled by 10 (the MCOT is ~0.06 while the constraints are O(1..100); unscaled, the monotone
+barrier update drives mu to 1e-6 within ~20 iterations and the iterates crawl); MUMPS.
+
+The same action with the same warm start gives the same result (IPOPT and MUMPS are
+deterministic on one thread).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from services.optimizer_worker import collocation as col
+from shared.action_space import ActionSpace
+from shared.errors import InputError
+from shared.robot_model import NU, AmberParams
+from shared.schemas.gait import (
+    EssentialValues,
+    GaitRequest,
+    GaitResult,
+    GaitTrajectory,
+    SolverOptions,
+    WarmStart,
+)
+
+#: ``progress(iteration, objective)`` called once per IPOPT iteration.
+ProgressCallback = Callable[[int, float], None]
+
+OBJECTIVE_SCALING = 10.0
+
+
+class _IterationForwarder(ca.Callback):
+    """IPOPT iteration callback that forwards to a replaceable Python target."""
+
+    def __init__(self, nx: int, ng: int, n_p: int) -> None:
+        ca.Callback.__init__(self)
+        self._sizes = {"x": nx, "f": 1, "g": ng, "lam_x": nx, "lam_g": ng, "lam_p": n_p}
+        self.target: ProgressCallback | None = None
+        self.iteration = 0
+        self.construct("iteration_forwarder", {})
+
+    def get_n_in(self) -> int:
+        return int(ca.nlpsol_n_out())
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return str(ca.nlpsol_out(i))
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = self._sizes[str(ca.nlpsol_out(i))]
+        return ca.Sparsity.dense(n, 1) if n != 1 else ca.Sparsity.scalar()
+
+    def eval(self, arg: Sequence[Any]) -> list[int]:
+        if self.target is not None:
+            self.target(self.iteration, float(arg[1]))
+        self.iteration += 1
+        return [0]
+
+
+@dataclass(frozen=True)
+class _Solution:
+    x: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    status: str
+    message: str
+    iterations: int
+    wall_time_s: float
+
+
+class GaitSolver:
+    """The gait NLP built once; :meth:`solve` re-solves it for each action.
+
+    Args:
+        params: the robot model.
+        options: NLP structure and IPOPT settings.
+        seeds: cold-start seed gaits; the nearest one (action space scaled by the
+            discretization) is used. Default: the paper's a* gait.
+        action_space: bounds the actions are validated against (paper Table I by default).
+    """
+
+    def __init__(
+        self,
+        params: AmberParams | None = None,
+        options: SolverOptions | None = None,
+        *,
+        seeds: Sequence[col.SeedGait] | None = None,
+        action_space: ActionSpace | None = None,
+    ) -> None:
+        t0 = time.perf_counter()
+        self.params = params if params is not None else AmberParams()
+        self.options = options if options is not None else SolverOptions()
+        self.action_space = action_space if action_space is not None else (
+            ActionSpace.paper_default()
+        )
+        self.seeds = list(seeds) if seeds else [col.PAPER_ASTAR_SEED]
+        o = self.options
+        self.structure = col.NlpStructure(
+            n_nodes=o.n_nodes,
+            scheme=o.scheme,
+            epsilon=o.epsilon,
+            min_normal_force_n=o.min_normal_force_n,
+        )
+        self.nlp = col.build_nlp(self.params, self.structure)
+        nlp = self.nlp
+        self._lbx = nlp.lbx.copy()
+        self._ubx = nlp.ubx.copy()
+        self._lbx[nlp.layout.T], self._ubx[nlp.layout.T] = o.step_time_bounds_s
+        self._g = ca.Function("g", [nlp.x, nlp.p], [nlp.g])
+        self._forwarder = _IterationForwarder(nlp.layout.n_x, int(nlp.g.numel()), col.N_PARAM)
+        problem = {"x": nlp.x, "p": nlp.p, "f": nlp.f, "g": nlp.g}
+        base: dict[str, Any] = {
+            "print_time": False,
+            "iteration_callback": self._forwarder,
+            "ipopt.print_level": o.print_level,
+            "ipopt.sb": "yes",
+            "ipopt.tol": o.tol,
+            "ipopt.constr_viol_tol": o.constr_viol_tol,
+            "ipopt.max_iter": o.max_iter,
+            "ipopt.max_wall_time": o.max_wall_time_s,
+            "ipopt.obj_scaling_factor": OBJECTIVE_SCALING,
+            "ipopt.linear_solver": "mumps",
+        }
+        warm: dict[str, Any] = {
+            **base,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-6,
+            "ipopt.warm_start_slack_bound_push": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+            "ipopt.mu_init": 1e-4,
+        }
+        self._cold = ca.nlpsol("gait_cold", "ipopt", problem, base)
+        self._warm = ca.nlpsol("gait_warm", "ipopt", problem, warm)
+        self.build_time_s = time.perf_counter() - t0
+
+    # ---- public API -----------------------------------------------------------------------
+    @property
+    def n_x(self) -> int:
+        """Length of the decision vector (of :attr:`WarmStart.x`)."""
+        return self.nlp.layout.n_x
+
+    def parameters(self, action: np.ndarray) -> np.ndarray:
+        """``(10,)`` NLP parameter vector ``[action, delta]``."""
+        return np.concatenate([np.asarray(action, dtype=float), np.asarray(self.options.delta)])
+
+    def initial_guess(self, action: np.ndarray) -> np.ndarray:
+        """Cold initial guess for ``action`` from the nearest seed gait."""
+        space = self.action_space
+        seed = min(
+            self.seeds,
+            key=lambda s: float(np.linalg.norm(space.scaled(s.action) - space.scaled(action))),
+        )
+        lo, hi = self.options.step_time_bounds_s
+        T = float(np.clip(action[4] / action[0], lo, hi))
+        return col.guess_from_seed(self.nlp, seed, step_time_s=T)
+
+    def solve(
+        self,
+        action: Sequence[float] | np.ndarray,
+        *,
+        warm_start: WarmStart | None = None,
+        progress: ProgressCallback | None = None,
+    ) -> GaitResult:
+        """Solve the gait NLP for ``action`` (project order, see :mod:`shared.action_space`).
+
+        Args:
+            action: ``(5,)`` essential-constraint targets [m/s, -, m, m/s, m].
+            warm_start: a previous solution of this same NLP (same model and options).
+            progress: called as ``progress(iteration, objective)`` every IPOPT iteration.
+
+        Returns:
+            The result; ``success=False`` when IPOPT does not converge or the solution violates
+            a constraint by more than ``options.constr_viol_tol``.
+
+        Raises:
+            InputError: the action is outside the action space or the warm start does not fit.
+        """
+        a = self.action_space.check(action)
+        p = self.parameters(a)
+        if warm_start is not None:
+            x0 = np.asarray(warm_start.x, dtype=float)
+            if x0.shape != (self.n_x,):
+                raise InputError(
+                    "warm_start.x",
+                    f"has {x0.size} values, this NLP has {self.n_x}",
+                    "warm-start only from a solution of the same options (n_nodes, scheme)",
+                )
+        else:
+            x0 = self.initial_guess(a)
+        sol = self._run(x0, p, warm_start, progress)
+        return self._result(a, p, sol, warm_started=warm_start is not None)
+
+    # ---- internals ------------------------------------------------------------------------
+    def _run(
+        self,
+        x0: np.ndarray,
+        p: np.ndarray,
+        warm_start: WarmStart | None,
+        progress: ProgressCallback | None,
+    ) -> _Solution:
+        nlp = self.nlp
+        args: dict[str, Any] = {
+            "x0": x0, "p": p, "lbx": self._lbx, "ubx": self._ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
+        }
+        solver = self._cold
+        if warm_start is not None and warm_start.lam_g is not None:
+            lam_g = np.asarray(warm_start.lam_g, dtype=float)
+            lam_x = np.asarray(warm_start.lam_x if warm_start.lam_x is not None else [])
+            if lam_g.shape == (nlp.lbg.size,) and lam_x.shape == (self.n_x,):
+                args["lam_g0"] = lam_g
+                args["lam_x0"] = lam_x
+                solver = self._warm
+        self._forwarder.target = progress
+        self._forwarder.iteration = 0
+        t0 = time.perf_counter()
+        try:
+            out = solver(**args)
+        finally:
+            self._forwarder.target = None
+        wall = time.perf_counter() - t0
+        stats = solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        return _Solution(
+            x=np.asarray(out["x"]).ravel(),
+            lam_g=np.asarray(out["lam_g"]).ravel(),
+            lam_x=np.asarray(out["lam_x"]).ravel(),
+            status=status,
+            message=_MESSAGES.get(status, status.replace("_", " ")),
+            iterations=int(stats.get("iter_count", 0)),
+            wall_time_s=wall,
+        )
+
+    def max_violation(self, x: np.ndarray, p: np.ndarray) -> float:
+        """Largest violation of any constraint or variable bound at ``x`` (unscaled)."""
+        g = np.asarray(self._g(x, p)).ravel()
+        nlp = self.nlp
+        viol = [
+            np.max(np.maximum(nlp.lbg - g, 0.0), initial=0.0),
+            np.max(np.maximum(g - nlp.ubg, 0.0), initial=0.0),
+            np.max(np.maximum(self._lbx - x, 0.0), initial=0.0),
+            np.max(np.maximum(x - self._ubx, 0.0), initial=0.0),
+        ]
+        return float(max(viol)) if np.all(np.isfinite(g)) else float("inf")
+
+    def _result(
+        self, action: np.ndarray, p: np.ndarray, sol: _Solution, *, warm_started: bool
+    ) -> GaitResult:
+        nlp = self.nlp
+        parts = nlp.layout.unpack(sol.x)
+        violation = self.max_violation(sol.x, p)
+        converged = sol.status == "Solve_Succeeded"
+        success = converged and violation <= self.options.constr_viol_tol
+        message = sol.message
+        if converged and not success:
+            message = (
+                f"{message}; but the max constraint violation {violation:.2e} exceeds "
+                f"constr_viol_tol {self.options.constr_viol_tol:.0e}"
+            )
+        essential, mcot, _ = nlp.evaluate(sol.x, p)
+        ess = np.asarray(essential).ravel()
+        T = float(parts["T"])
+        lam = parts["lam"]
+        fz = lam[:, 1]
+        ratio = np.abs(lam[:, 0]) / np.maximum(fz, 1e-12)
+        times = col.point_times(self.structure, T)
+        q, v = parts["q"], parts["v"]
+        finite = bool(np.all(np.isfinite(sol.x)))
+        trajectory = GaitTrajectory(
+            t_s=times.tolist(),
+            q=q.tolist(),
+            v=v.tolist(),
+            a=parts["a"].tolist(),
+            u_nm=parts["u"].tolist(),
+            contact_force_n=lam.tolist(),
+            x_minus=np.concatenate([q[-1], v[-1]]).tolist(),
+            impact_impulse_ns=parts["impulse"].tolist(),
+        )
+        return GaitResult(
+            model_id=self.params.model_id,
+            options_hash=self.options.options_hash(),
+            action=action.tolist(),
+            success=bool(success and finite),
+            status=sol.status,
+            message=message,
+            iterations=sol.iterations,
+            wall_time_s=sol.wall_time_s,
+            max_violation=violation,
+            alpha=parts["alpha"].tolist(),
+            step_time_s=T,
+            theta_plus=float(parts["theta_plus"]),
+            theta_minus=float(parts["theta_minus"]),
+            x0=np.concatenate([q[0], v[0]]).tolist(),
+            essential=EssentialValues(
+                velocity_mps=float(ess[0]),
+                clearance_tau=float(ess[1]),
+                min_clearance_m=float(ess[2]),
+                impact_velocity_mps=float(ess[3]),
+                step_length_m=float(ess[4]),
+            ),
+            mcot=float(mcot),
+            peak_torque_nm=float(np.max(np.abs(parts["u"]))) if NU else 0.0,
+            min_normal_force_n=float(np.min(fz)),
+            max_friction_ratio=float(np.max(ratio)),
+            trajectory=trajectory,
+            warm_started=warm_started,
+            warm_start=WarmStart(
+                x=sol.x.tolist(), lam_g=sol.lam_g.tolist(), lam_x=sol.lam_x.tolist()
+            ),
+        )
+
+
+_MESSAGES = {
+    "Solve_Succeeded": "optimal solution found",
+    "Solved_To_Acceptable_Level": "stopped at IPOPT's acceptable level (not optimal)",
+    "Maximum_Iterations_Exceeded": "iteration limit reached before convergence",
+    "Maximum_WallTime_Exceeded": "wall-time limit reached before convergence",
+    "Infeasible_Problem_Detected": "the constraints appear locally infeasible for this action",
+    "Restoration_Failed": "IPOPT's feasibility restoration failed",
+}
+
+_SOLVERS: dict[tuple[str, str, float, int], GaitSolver] = {}
+
+
+def get_solver(params: AmberParams, options: SolverOptions) -> GaitSolver:
+    """The per-process :class:`GaitSolver` of ``(params, options)`` (built on first use)."""
+    key = (params.model_id, options.options_hash(), options.max_wall_time_s, options.print_level)
+    solver = _SOLVERS.get(key)
+    if solver is None:
+        solver = GaitSolver(params, options)
+        _SOLVERS[key] = solver
+    return solver
+
+
+def solve_gait(
+    request: GaitRequest,
+    *,
+    solver: GaitSolver | None = None,
+    warm_start: WarmStart | None = None,
+    progress: ProgressCallback | None = None,
+) -> GaitResult:
+    """Solve one :class:`GaitRequest` (the task-facing edge).
+
+    Args:
+        request: the action and solver options.
+        solver: a solver built for ``request.options``; default: the per-process cached one
+            for the default :class:`AmberParams`.
+        warm_start: a previous solution of the same NLP.
+        progress: per-iteration callback, see :meth:`GaitSolver.solve`.
+
+    Raises:
+        InputError: bad action, a solver built for other options, or a warm start that does
+            not fit.
+    """
+    if solver is None:
+        solver = get_solver(AmberParams(), request.options)
+    elif solver.options.options_hash() != request.options.options_hash():
+        raise InputError(
+            "solver",
+            "was built for other solver options than request.options",
+            "pass a solver built with request.options, or none",
+        )
+    result = solver.solve(request.action, warm_start=warm_start, progress=progress)
+    return result.model_copy(update={"request_id": request.request_id})

@@ -1,0 +1,95 @@
+"""IPOPT solves of the gait NLP: the paper's a*, determinism, bad input, non-convergence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.optimizer_worker.solver import GaitSolver, get_solver, solve_gait
+from shared.errors import InputError
+from shared.robot_model import AmberParams
+from shared.schemas.gait import GaitRequest, SolverOptions, WarmStart
+
+A_STAR = [0.4399, 0.5425, 0.0759, -0.6040, 0.3190]
+
+
+@pytest.fixture(scope="module")
+def solver() -> GaitSolver:
+    return get_solver(AmberParams(), SolverOptions())
+
+
+@pytest.fixture(scope="module")
+def astar_result(solver: GaitSolver):  # type: ignore[no-untyped-def]
+    return solver.solve(A_STAR)
+
+
+def test_paper_astar_solves_within_delta(solver: GaitSolver, astar_result) -> None:  # type: ignore[no-untyped-def]
+    r = astar_result
+    assert r.success, r.message
+    assert r.status == "Solve_Succeeded"
+    assert r.max_violation <= 1e-6
+    delta = solver.options.delta
+    ess = r.essential.as_list()
+    for i in (0, 3, 4):
+        assert abs(ess[i] - A_STAR[i]) <= delta[i] + 1e-6, i
+    assert ess[1] == pytest.approx(A_STAR[1])
+    assert ess[2] >= A_STAR[2] - 1e-6
+    lo, hi = solver.options.step_time_bounds_s
+    assert lo - 1e-9 <= r.step_time_s <= hi + 1e-9
+    assert r.essential.velocity_mps == pytest.approx(r.essential.step_length_m / r.step_time_s,
+                                                     rel=0.02)
+    assert 0.0 < r.mcot < 1.0
+    assert r.min_normal_force_n >= solver.options.min_normal_force_n - 1e-6
+    assert r.max_friction_ratio <= AmberParams().friction_coefficient + 1e-6
+    assert r.peak_torque_nm <= AmberParams().torque_limit_nm + 1e-6
+    assert r.model_id == AmberParams().model_id
+    assert r.trajectory is not None
+    K = len(r.trajectory.t_s)
+    assert len(r.trajectory.q) == 2 * solver.options.n_nodes - 1
+    assert len(r.trajectory.q) == K and len(r.trajectory.u_nm[0]) == 4
+    assert r.trajectory.t_s[-1] == pytest.approx(r.step_time_s)
+    assert r.x0 == pytest.approx(r.trajectory.q[0] + r.trajectory.v[0])
+    assert r.warm_start is not None and len(r.warm_start.x) == solver.n_x
+
+
+def test_warm_started_resolve_is_deterministic(solver: GaitSolver, astar_result) -> None:  # type: ignore[no-untyped-def]
+    neighbour = [0.44, 0.5425, 0.0759, -0.60, 0.32]
+    first = solver.solve(neighbour, warm_start=astar_result.warm_start)
+    second = solver.solve(neighbour, warm_start=astar_result.warm_start)
+    assert first.success and first.warm_started
+    assert first.iterations == second.iterations
+    assert first.warm_start is not None and second.warm_start is not None
+    assert np.array_equal(first.warm_start.x, second.warm_start.x)
+    assert first.mcot == second.mcot
+
+
+def test_action_outside_bounds_names_the_field(solver: GaitSolver) -> None:
+    with pytest.raises(InputError) as info:
+        solver.solve([0.44, 0.54, 0.076, -0.6, 0.9])
+    assert info.value.field == "action.step_length_m"
+    with pytest.raises(InputError) as info:
+        solve_gait(GaitRequest(action=[2.0, 0.54, 0.076, -0.6, 0.32]), solver=solver)
+    assert "velocity_mps" in str(info.value)
+
+
+def test_warm_start_of_wrong_size_is_refused(solver: GaitSolver) -> None:
+    with pytest.raises(InputError) as info:
+        solver.solve(A_STAR, warm_start=WarmStart(x=[0.0, 1.0]))
+    assert info.value.field == "warm_start.x"
+
+
+def test_iteration_limit_is_a_failed_result_not_an_exception() -> None:
+    limited = GaitSolver(AmberParams(), SolverOptions(max_iter=3))
+    seen: list[int] = []
+    r = limited.solve(A_STAR, progress=lambda it, obj: seen.append(it))
+    assert not r.success
+    assert r.status == "Maximum_Iterations_Exceeded"
+    assert r.iterations == 3
+    assert seen == [0, 1, 2, 3]
+
+
+def test_solve_gait_uses_the_cached_solver_and_keeps_the_request_id(solver: GaitSolver) -> None:
+    req = GaitRequest(action=A_STAR, request_id="r-1")
+    assert get_solver(AmberParams(), req.options) is solver
+    with pytest.raises(InputError):
+        solve_gait(req, solver=GaitSolver(AmberParams(), SolverOptions(n_nodes=6)))
