@@ -387,17 +387,13 @@ def _payload(sample: Any) -> bytes:
 
 
 def run(*, settings: BridgeSettings, stop: threading.Event | None = None) -> None:
-    """Open a session and run the bridge until ``stop`` is set (or Ctrl-C)."""
-    from services.robot_bridge.transport import open_session
+    """Open a session and run the bridge until ``stop`` is set (or SIGTERM / Ctrl-C)."""
+    from services.robot_bridge.transport import open_session, stop_on_signals
 
     stop = stop or threading.Event()
+    stop_on_signals(stop)
     with open_session(settings.zenoh) as session, Bridge(session, settings):
-        try:
-            while not stop.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            pass
-
+        stop.wait()
 
 def main() -> None:
     """``python -m services.robot_bridge.bridge``: settings from the environment."""

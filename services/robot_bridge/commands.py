@@ -1,4 +1,4 @@
-"""``gaitpref bridge``, ``gaitpref sim-robot`` and ``gaitpref bridge-schemas``.
+"""``gaitpref bridge``, ``sim-robot``, ``robot-trial`` and ``bridge-schemas``.
 
 Every option also comes from the environment (``GAITPREF_BRIDGE_*`` and
 ``GAITPREF_BRIDGE_SIM_*``, see :mod:`services.robot_bridge.settings`); the flags override it.
@@ -95,6 +95,61 @@ def sim_robot(
     run(settings=base.model_copy(update=overrides) if overrides else base)
 
 
+def robot_trial(
+    released: Annotated[
+        str | None,
+        typer.Option("--released", help="a released gait, FILE:INDEX, e.g. amber_p:19"),
+    ] = None,
+    gait_result: Annotated[
+        Path | None, typer.Option("--gait-result", help="a GaitResult JSON file to run")
+    ] = None,
+    robot_id: Annotated[str, typer.Option("--robot-id")] = "amber3m-sim",
+    connect: Annotated[
+        list[str] | None, typer.Option("--connect", help="bridge endpoint (repeat)")
+    ] = None,
+    steps: Annotated[int | None, typer.Option("--steps", min=1)] = 20,
+    duration_s: Annotated[float | None, typer.Option("--duration-s", min=0.001)] = None,
+    trial_id: Annotated[str | None, typer.Option("--trial-id")] = None,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", min=1)] = 300.0,
+) -> None:
+    """Run one trial through the bridge (as the learner would) and print its summary as JSON."""
+    import time
+
+    from services.robot_bridge.client import RobotClient
+    from services.robot_bridge.gaits import command_from_released, load_released, reference_dir
+    from services.robot_bridge.settings import ZenohSettings
+    from services.robot_bridge.transport import open_session
+    from shared.errors import InputError
+    from shared.schemas.bridge import GaitCommand, TrialState
+    from shared.schemas.gait import GaitResult
+
+    tid = trial_id or f"cli-{int(time.time() * 1000)}"
+    if (released is None) == (gait_result is None):
+        raise InputError(
+            "--released/--gait-result", "give exactly one", "e.g. --released amber_p:19"
+        )
+    if released is not None:
+        stem, _, index = released.partition(":")
+        if not index.isdigit():
+            raise InputError("--released", f"{released!r} is not FILE:INDEX", "e.g. amber_p:19")
+        root = Path(__file__).resolve().parents[2]
+        entry = load_released(reference_dir(root) / "icra2021" / f"{stem}.json", int(index))
+        cmd = command_from_released(entry, trial_id=tid, n_steps=steps, duration_s=duration_s)
+    else:
+        assert gait_result is not None
+        result = GaitResult.model_validate_json(gait_result.read_bytes())
+        cmd = GaitCommand.from_gait_result(
+            result, trial_id=tid, n_steps=steps, duration_s=duration_s
+        )
+    zs = ZenohSettings(mode="client", connect=connect or ["tcp/127.0.0.1:7447"])
+    with open_session(zs) as session, RobotClient(session, robot_id) as client:
+        time.sleep(0.2)
+        outcome = client.run_trial(cmd, timeout_s=timeout_s)
+    typer.echo(outcome.model_dump_json(indent=2))
+    if isinstance(outcome, TrialState):
+        raise typer.Exit(code=2)
+
+
 def bridge_schemas(
     out: Annotated[Path | None, typer.Argument(help="write here instead of stdout")] = None,
 ) -> None:
@@ -105,9 +160,10 @@ def bridge_schemas(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``gaitpref bridge``, ``gaitpref sim-robot`` and ``gaitpref bridge-schemas``."""
+    """Add ``gaitpref bridge``, ``sim-robot``, ``robot-trial`` and ``bridge-schemas``."""
     app.command("bridge")(bridge)
     app.command("sim-robot")(sim_robot)
+    app.command("robot-trial")(robot_trial)
     app.command("bridge-schemas")(bridge_schemas)
 
 

@@ -277,17 +277,13 @@ class SimRobot:
 
 
 def run(*, settings: SimRobotSettings, stop: threading.Event | None = None) -> None:
-    """Open a session, serve as the simulated robot until ``stop`` is set (or Ctrl-C)."""
-    from services.robot_bridge.transport import open_session
+    """Serve as the simulated robot until ``stop`` is set (or SIGTERM / Ctrl-C)."""
+    from services.robot_bridge.transport import open_session, stop_on_signals
 
     stop = stop or threading.Event()
+    stop_on_signals(stop)
     with open_session(settings.zenoh) as session, SimRobot(session, settings):
-        try:
-            while not stop.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            pass
-
+        stop.wait()
 
 def main() -> None:
     """``python -m services.robot_bridge.sim_robot``: settings from the environment."""

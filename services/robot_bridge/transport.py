@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
+import threading
 import time
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -30,6 +32,17 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     cfg.insert_json5("listen/endpoints", json.dumps(settings.listen))
     cfg.insert_json5("connect/endpoints", json.dumps(settings.connect))
     return cfg
+
+
+def stop_on_signals(stop: threading.Event) -> None:
+    """Make SIGTERM and SIGINT set ``stop`` (a clean shutdown of a service's ``run``).
+
+    Only from the main thread (Python's rule); elsewhere the caller owns shutdown.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda _sig, _frame: stop.set())
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:

@@ -204,42 +204,63 @@ def test_emergency_stop_stops_the_robot_at_once(a_star: dict[str, Any]) -> None:
         assert summary.duration_s < 0.5 + latency + 0.3
 
 
-def test_watchdog_aborts_when_telemetry_stops(a_star: dict[str, Any], tmp_path: Path) -> None:
-    with rig("it-dog", watchdog_s=0.3, in_process_robot=False) as r:
-        env = {
-            **os.environ,
-            "OMP_NUM_THREADS": "1",
-            "GAITPREF_BRIDGE_SIM_ROBOT_ID": "it-dog",
-            "GAITPREF_BRIDGE_SIM_CONNECT": json.dumps([r.endpoint]),
-            "GAITPREF_BRIDGE_SIM_REAL_TIME_FACTOR": "1.0",
-        }
-        log = (tmp_path / "sim_robot.log").open("wb")
+@contextmanager
+def robot_process(endpoint: str, robot_id: str, logfile: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """The simulated robot as its own process (``python -m services.robot_bridge.sim_robot``)."""
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "GAITPREF_BRIDGE_SIM_ROBOT_ID": robot_id,
+        "GAITPREF_BRIDGE_SIM_CONNECT": json.dumps([endpoint]),
+        "GAITPREF_BRIDGE_SIM_REAL_TIME_FACTOR": "1.0",
+    }
+    with logfile.open("wb") as log:
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.robot_bridge.sim_robot"],
             cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
         )
         try:
-            _wait(lambda: r.bridge.robot_model_id is not None and r.bridge.robot_alive, 60.0,
-                  "robot process")
-            cmd = command_from_released(a_star, trial_id="dog-1", n_steps=200)
-            r.client.send_gait(cmd)
-            r.client.wait_state("dog-1", "accepted", timeout_s=10)
-            r.client.control("start", "dog-1")
-            r.client.wait_state("dog-1", "running", timeout_s=10)
-            time.sleep(0.5)
-            os.kill(proc.pid, signal.SIGSTOP)  # the controller hangs: telemetry stops
-            t_stop = time.monotonic()
-            summary = r.client.wait_summary("dog-1", timeout_s=5)
-            waited = time.monotonic() - t_stop
-            assert summary.outcome == "watchdog" and not summary.walked
-            assert "telemetry stopped" in summary.reason
-            assert waited + 0.05 >= 0.3 and waited < 1.5
-            aborted = r.client.wait_state("dog-1", "aborted")
-            assert "telemetry" in aborted.reason
+            yield proc
         finally:
-            proc.kill()  # SIGKILL works on a stopped process
+            proc.kill()  # SIGKILL also ends a stopped process
             proc.wait(timeout=10)
-            log.close()
+
+
+def _start_long_trial(r: Rig, a_star: dict[str, Any], trial_id: str) -> None:
+    _wait(lambda: r.bridge.robot_model_id is not None and r.bridge.robot_alive, 60.0,
+          "robot process")
+    r.client.send_gait(command_from_released(a_star, trial_id=trial_id, n_steps=200))
+    r.client.wait_state(trial_id, "accepted", timeout_s=10)
+    r.client.control("start", trial_id)
+    r.client.wait_state(trial_id, "running", timeout_s=10)
+    time.sleep(0.5)
+
+
+def test_watchdog_aborts_when_telemetry_stops(a_star: dict[str, Any], tmp_path: Path) -> None:
+    with rig("it-dog", watchdog_s=0.3, in_process_robot=False) as r, \
+            robot_process(r.endpoint, "it-dog", tmp_path / "robot.log") as proc:
+        _start_long_trial(r, a_star, "dog-1")
+        os.kill(proc.pid, signal.SIGSTOP)  # the controller hangs: telemetry stops
+        t_stop = time.monotonic()
+        summary = r.client.wait_summary("dog-1", timeout_s=5)
+        waited = time.monotonic() - t_stop
+        assert summary.outcome == "watchdog" and not summary.walked
+        assert "telemetry stopped" in summary.reason
+        assert 0.25 <= waited < 1.5
+        aborted = r.client.wait_state("dog-1", "aborted")
+        assert "telemetry" in aborted.reason
+
+
+def test_losing_the_robot_aborts_the_trial_at_once(a_star: dict[str, Any], tmp_path: Path) -> None:
+    with rig("it-gone", watchdog_s=10.0, in_process_robot=False) as r, \
+            robot_process(r.endpoint, "it-gone", tmp_path / "robot.log") as proc:
+        _start_long_trial(r, a_star, "gone-1")
+        proc.kill()  # the controller dies: its liveliness token goes with its session
+        t_kill = time.monotonic()
+        summary = r.client.wait_summary("gone-1", timeout_s=5)
+        assert time.monotonic() - t_kill < 2.0  # long before the 10 s watchdog
+        assert summary.outcome == "watchdog" and "liveliness" in summary.reason
+        assert not r.bridge.robot_alive
 
 
 def test_gait_for_another_model_is_refused_with_a_reason(a_star: dict[str, Any]) -> None:
