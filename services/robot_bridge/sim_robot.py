@@ -62,6 +62,48 @@ def frames_to_batch(trial_id: str, seq0: int, frames: list[Frame]) -> TelemetryB
     )
 
 
+class _BatchBuffer:
+    """Preallocated frame arrays of one telemetry batch (no per-frame allocation)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.n = 0
+        self.t_s = np.zeros(size)
+        self.q = np.zeros((size, 7))
+        self.v = np.zeros((size, 7))
+        self.u_nm = np.zeros((size, 4), dtype=np.float32)
+        self.tau = np.zeros(size, dtype=np.float32)
+        self.belt_mps = np.zeros(size, dtype=np.float32)
+        self.push_n = np.zeros(size, dtype=np.float32)
+        self.stance = np.zeros(size, dtype=np.uint8)
+        self.events = np.zeros(size, dtype=np.uint8)
+
+    def add(self, f: Frame) -> None:
+        i = self.n
+        self.t_s[i] = f.t_s
+        self.q[i] = f.q
+        self.v[i] = f.v
+        self.u_nm[i] = f.u_nm
+        self.tau[i] = f.tau
+        self.belt_mps[i] = f.belt_mps
+        self.push_n[i] = f.push_n
+        self.stance[i] = f.stance
+        self.events[i] = f.events
+        self.n = i + 1
+
+    def take(self, trial_id: str, seq0: int) -> bytes:
+        """Encode the buffered frames and empty the buffer."""
+        n = self.n
+        self.n = 0
+        return encode_telemetry(
+            TelemetryBatch(
+                trial_id=trial_id, seq0=seq0, t_s=self.t_s[:n], q=self.q[:n], v=self.v[:n],
+                u_nm=self.u_nm[:n], tau=self.tau[:n], belt_mps=self.belt_mps[:n],
+                push_n=self.push_n[:n], stance=self.stance[:n], events=self.events[:n],
+            )
+        )
+
+
 class SimRobot:
     """The simulated robot on a zenoh session.
 
@@ -235,7 +277,7 @@ class SimRobot:
         self._status("running", trial_id=tid)
         rtf = self.settings.real_time_factor
         per_batch = self.settings.frames_per_batch
-        batch: list[Frame] = []
+        buf = _BatchBuffer(per_batch)
         seq0 = 0
         t_wall0 = self.clock()
         state: RobotStateName = "completed"
@@ -247,12 +289,12 @@ class SimRobot:
                 state, reason = "estopped", "emergency stop"
                 break
             frame = self.sim.step()
-            batch.append(frame)
+            buf.add(frame)
             end = bool(frame.events & EVENT_END)
-            if len(batch) >= per_batch or end:
-                self._pub_tel.put(encode_telemetry(frames_to_batch(tid, seq0, batch)))
-                seq0 += len(batch)
-                batch = []
+            if buf.n >= per_batch or end:
+                n = buf.n
+                self._pub_tel.put(buf.take(tid, seq0))
+                seq0 += n
                 if rtf > 0:
                     ahead = frame.t_s / rtf - (self.clock() - t_wall0)
                     if ahead > 0:
@@ -264,9 +306,10 @@ class SimRobot:
             if self._stop.is_set():
                 state, reason = "stopped", "stop requested"
                 break
-        if batch and state != "estopped":
-            self._pub_tel.put(encode_telemetry(frames_to_batch(tid, seq0, batch)))
-            seq0 += len(batch)
+        if buf.n and state != "estopped":
+            n = buf.n
+            self._pub_tel.put(buf.take(tid, seq0))
+            seq0 += n
         # an emergency stop zeroes the torques at once; the frames already sent stay valid
         self._status(
             state, trial_id=tid, reason=reason, t_s=sim_state.t_s, steps=sim_state.steps,
