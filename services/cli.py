@@ -42,6 +42,9 @@ def _register() -> None:
     from services.optimizer_worker import worker_commands
 
     worker_commands.register(app)
+    from services.robot_bridge import commands as bridge_commands
+
+    bridge_commands.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:
