@@ -331,8 +331,6 @@ class ExperimentRecord(BaseModel):
     iterations: list[IterationRecord] = Field(default_factory=list)
     #: ids of every applied :class:`Preference` message (duplicates are recognized).
     applied_message_ids: list[str] = Field(default_factory=list)
-    #: Rejected preference messages so far.
-    rejected_messages: int = 0
 
     @property
     def current(self) -> IterationRecord | None:

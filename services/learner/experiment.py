@@ -1,0 +1,848 @@
+"""The experiment service core: learner -> solves -> trials -> operator preference -> learner.
+
+One :class:`ExperimentService` runs one experiment (paper: Tucker et al., ICRA 2021, Sec. V,
+Algorithm 1 on hardware). Each iteration:
+
+1. **propose**: ``learner.ask()`` gives the batch; its gaits get the slots ``A``, ``B``, ...;
+2. **solve**: the whole batch goes to the solve client at once (the optimizer workers solve the
+   gaits in parallel), so while the operator watches gait ``A`` on the robot, ``B`` is already
+   being solved (or is served from the gait cache);
+3. **run**: each solved gait is sent to the robot, in slot order, as one trial; the bridge's
+   :class:`~shared.schemas.bridge.TrialSummary` is recorded;
+4. **judge**: the service publishes an :class:`~shared.schemas.experiment.ExperimentState` with
+   phase ``awaiting_preference`` and waits for a
+   :class:`~shared.schemas.experiment.Preference` from any client; with
+   ``presolve_next`` it meanwhile pre-solves the next batch of every possible answer;
+5. **tell**: the validated preference is told to the learner (gaits that failed to solve or fell
+   are passed as ``failed``: the learner's policy ranks them below every walking gait); if fewer
+   than two gaits walked there is nothing to compare and the iteration is told at once.
+
+The record (:class:`~shared.schemas.experiment.ExperimentRecord`, learner state included) is
+written to the store after every change, so a restarted service continues exactly where the
+last one stopped: the same pending batch, the trials not yet run, the prompt not yet answered.
+A preference is told on a copy of the learner and adopted only once the record holding it is
+stored: a failed write loses nothing and changes nothing.
+
+The service has no I/O of its own: the store, the solve client, the robot, the publisher of its
+state and the clock are injected (see :mod:`services.learner.experiment_adapters` and
+:mod:`services.learner.experiment_node` for the Redis, Celery and zenoh edges).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from itertools import combinations
+from typing import Any, Protocol
+
+from pydantic import ValidationError
+
+from services.learner.experiment_store import ExperimentStore, StaleRecordError
+from services.learner.linecospar import LineCoSparNLP
+from shared import keys
+from shared.action_space import ActionSpace
+from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
+from shared.schemas.bridge import GaitCommand, TrialState, TrialSummary
+from shared.schemas.experiment import (
+    ExperimentConfig,
+    ExperimentError,
+    ExperimentPhase,
+    ExperimentRecord,
+    ExperimentState,
+    IterationRecord,
+    Preference,
+    PreferenceAck,
+    SlotState,
+    ToldFeedback,
+    TrialRecord,
+    slot_index,
+    slot_label,
+)
+from shared.schemas.gait import GaitResult
+
+log = logging.getLogger("gaitpref.experiment")
+
+
+# ---- injected pieces --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SolvedGait:
+    """One finished solve of a submitted batch.
+
+    Attributes:
+        index: position in the submitted list of actions.
+        result: the solver's result (``success`` may be False), or None if the task failed.
+        gait_id: the gait cache id of a successful solve.
+        error: why there is no result (e.g. the hard time limit).
+    """
+
+    index: int
+    result: GaitResult | None
+    gait_id: str | None = None
+    error: str | None = None
+
+    @property
+    def success(self) -> bool:
+        return self.result is not None and self.result.success
+
+
+class SolveBatch(Protocol):
+    """A submitted batch of solves."""
+
+    def as_completed(self, *, timeout_s: float) -> Iterator[SolvedGait]:
+        """Yield each solve as it finishes; raise :class:`BatchTimeoutError` past the timeout."""
+        ...
+
+    def cancel(self) -> None:
+        """Revoke the solves not started yet."""
+        ...
+
+
+class SolveClient(Protocol):
+    """Submits batches of actions to the optimizer (e.g. the Celery workers)."""
+
+    def submit(self, actions: Sequence[Sequence[float]]) -> SolveBatch: ...
+
+
+class TrialRunner(Protocol):
+    """Runs one gait on the robot (e.g. :class:`services.robot_bridge.client.RobotClient`)."""
+
+    def run_trial(
+        self, command: GaitCommand, *, timeout_s: float = 120.0
+    ) -> TrialSummary | TrialState:
+        """Run the gait; the summary, or the ``refused`` state if the bridge refused it.
+
+        Raises ``ServiceUnavailableError`` if the bridge does not answer in time."""
+        ...
+
+
+StateCallback = Callable[[ExperimentState], None]
+EventCallback = Callable[[str, ExperimentRecord], None]
+
+
+def make_learner(config: ExperimentConfig, space: ActionSpace) -> LineCoSparNLP:
+    """The learner an experiment with ``config`` starts from."""
+    if config.learner == "paper":
+        return LineCoSparNLP.paper(space, config.n_per_iteration, config.random_seed)
+    return LineCoSparNLP(space, n_per_iteration=config.n_per_iteration,
+                         random_seed=config.random_seed)
+
+
+class PreferenceRejectedError(InputError):
+    """A preference message the service refuses (the field, the problem, the fix)."""
+
+
+# ---- the service -------------------------------------------------------------------------------
+
+
+class ExperimentService:
+    """Runs one preference experiment.
+
+    Args:
+        experiment_id: the experiment (one key-expression chunk).
+        store: where the record lives (resumed from if it exists).
+        solver: submits batches of solves.
+        robot: runs trials.
+        config: configuration of a *new* experiment (a stored experiment keeps its own).
+        space: the action space (default: the paper's Table I).
+        clock: wall clock [s since the epoch] for the record's timestamps.
+        on_state: called with every new :class:`ExperimentState` (the zenoh edge publishes it).
+        on_event: progress callback ``(event, record)``: ``proposed``, ``solved``,
+            ``trial``, ``awaiting``, ``told``, ``finished``.
+    """
+
+    def __init__(
+        self,
+        *,
+        experiment_id: str,
+        store: ExperimentStore,
+        solver: SolveClient,
+        robot: TrialRunner,
+        config: ExperimentConfig | None = None,
+        space: ActionSpace | None = None,
+        clock: Callable[[], float] = time.time,
+        on_state: StateCallback | None = None,
+        on_event: EventCallback | None = None,
+    ) -> None:
+        keys.experiment_key(experiment_id, keys.EXPERIMENT_STATE_LEAF)  # validates the id
+        self.experiment_id = experiment_id
+        self.store = store
+        self.solver = solver
+        self.robot = robot
+        self.space = space or ActionSpace.paper_default()
+        self.clock = clock
+        self._new_config = config or ExperimentConfig()
+        self._on_state = on_state
+        self._on_event = on_event
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
+        self._record: ExperimentRecord | None = None
+        self._learner: LineCoSparNLP | None = None
+        self._phase: ExperimentPhase = "proposing"
+        self._message = ""
+        self._presolves: list[tuple[list[list[float]], SolveBatch]] = []
+        self.preference_key = keys.experiment_key(experiment_id, keys.EXPERIMENT_PREFERENCE_LEAF)
+
+    # ---- state -----------------------------------------------------------------------------
+    @property
+    def record(self) -> ExperimentRecord:
+        """The current record (as stored)."""
+        if self._record is None:
+            raise InputError("service", "not opened", "call open() or run() first")
+        return self._record
+
+    @property
+    def learner(self) -> LineCoSparNLP:
+        if self._learner is None:
+            raise InputError("service", "not opened", "call open() or run() first")
+        return self._learner
+
+    @property
+    def config(self) -> ExperimentConfig:
+        return self.record.config
+
+    def open(self) -> ExperimentRecord:
+        """Load the experiment from the store (resume) or create it."""
+        with self._lock:
+            rec = self.store.load(self.experiment_id)
+            if rec is None:
+                learner = make_learner(self._new_config, self.space)
+                now = self.clock()
+                rec = self.store.save(
+                    ExperimentRecord(
+                        experiment_id=self.experiment_id,
+                        config=self._new_config,
+                        created_at_unix_s=now,
+                        updated_at_unix_s=now,
+                        learner_state=learner.state_dict(),
+                    )
+                )
+                log.info("experiment %s created", self.experiment_id)
+            else:
+                learner = LineCoSparNLP.from_state(rec.learner_state)
+                log.info(
+                    "experiment %s resumed at revision %d (%d iterations told)",
+                    self.experiment_id, rec.revision, rec.iterations_done,
+                )
+            self._record = rec
+            self._learner = learner
+            self._phase = self._phase_of(rec)
+            self._publish()
+            return rec
+
+    def _phase_of(self, rec: ExperimentRecord) -> ExperimentPhase:
+        if rec.status == "finished":
+            return "finished"
+        cur = rec.current
+        if cur is None or cur.phase == "told":
+            return "proposing"
+        if cur.phase == "awaiting_preference":
+            return "awaiting_preference"
+        return "running" if any(t.trial_attempts for t in cur.trials) else "solving"
+
+    def _save(self, rec: ExperimentRecord, event: str | None = None,
+              log_entries: list[dict[str, Any]] | None = None) -> ExperimentRecord:
+        rec = rec.model_copy(update={"updated_at_unix_s": self.clock()})
+        stored = self.store.save(rec, log=log_entries)
+        self._record = stored
+        self._changed.notify_all()
+        if event is not None and self._on_event is not None:
+            self._on_event(event, stored)
+        return stored
+
+    def _update_current(self, it: IterationRecord) -> IterationRecord:
+        rec = self.record
+        iterations = [*rec.iterations[:-1], it]
+        self._save(rec.model_copy(update={"iterations": iterations}))
+        return it
+
+    # ---- the prompt ------------------------------------------------------------------------
+    def state(self) -> ExperimentState:
+        """The :class:`ExperimentState` now (what the zenoh queryable answers)."""
+        with self._lock:
+            rec = self.record
+            cur = rec.current
+            slots: list[SlotState] = []
+            judge: list[str] = []
+            iteration = rec.iterations_done
+            if cur is not None and cur.phase != "told":
+                iteration = cur.iteration
+                for t in cur.trials:
+                    s = t.summary
+                    reason = t.solve_message if t.solve_status == "failed" else t.not_run_reason
+                    if s is not None and not s.walked:
+                        reason = f"{s.outcome}: {s.reason}" if s.reason else s.outcome
+                    slots.append(
+                        SlotState(
+                            slot=t.slot, action=t.action, status=t.status,
+                            trial_id=t.trial_id, gait_id=t.gait_id, reason=reason,
+                            steps_taken=None if s is None else s.steps_taken,
+                            mean_forward_velocity_mps=(
+                                None if s is None else s.mean_forward_velocity_mps
+                            ),
+                            mcot=None if s is None else s.mcot,
+                        )
+                    )
+                if cur.phase == "awaiting_preference":
+                    judge = [t.slot for t in cur.trials if t.walked]
+            history = rec.a_star_history
+            return ExperimentState(
+                experiment_id=rec.experiment_id,
+                iteration=iteration,
+                phase=self._phase,
+                slots=slots,
+                judge=judge,
+                preference_key=self.preference_key,
+                iterations_done=rec.iterations_done,
+                max_iterations=rec.config.max_iterations,
+                a_star=history[-1] if history else None,
+                a_star_history=history,
+                message=self._message,
+                t_unix_s=self.clock(),
+            )
+
+    def _publish(self, message: str = "") -> None:
+        self._message = message
+        if self._on_state is not None:
+            try:
+                self._on_state(self.state())
+            except Exception:  # a publisher failure must not stop the experiment
+                log.exception("publishing the experiment state failed")
+
+    # ---- running ---------------------------------------------------------------------------
+    def run(self, *, stop: threading.Event | None = None) -> ExperimentRecord:
+        """Run the experiment until ``max_iterations`` are told or ``stop`` is set.
+
+        Raises:
+            ServiceUnavailableError: the store, the workers or the robot stayed unreachable
+                (the record holds everything done so far; run again to resume).
+        """
+        stop = stop or threading.Event()
+        if self._record is None:
+            self.open()
+        while not stop.is_set():
+            if not self.advance(stop=stop):
+                break
+            with self._lock:
+                while self._phase == "awaiting_preference" and not stop.is_set():
+                    self._changed.wait(0.2)
+        with self._lock:
+            if self._phase != "finished":
+                self._phase = "stopped"
+                self._publish("stopped; run the service again to resume")
+            self._cancel_presolves(keep=None)
+        return self.record
+
+    def advance(self, *, stop: threading.Event | None = None) -> bool:
+        """Take the experiment to its next operator prompt (or the end).
+
+        Returns:
+            False once the experiment is finished, else True (the phase is then
+            ``awaiting_preference``, or the iteration was told automatically).
+        """
+        stop = stop or threading.Event()
+        with self._lock:
+            rec = self.record
+            cur = rec.current
+            limit = rec.config.max_iterations
+            if rec.status == "finished" or (
+                (cur is None or cur.phase == "told") and limit is not None
+                and rec.iterations_done >= limit
+            ):
+                if rec.status != "finished":
+                    self._save(rec.model_copy(update={"status": "finished"}), "finished")
+                self._phase = "finished"
+                self._publish(f"finished after {self.record.iterations_done} iterations")
+                return False
+            if cur is None or cur.phase == "told":
+                cur = self._propose()
+            if cur.phase == "awaiting_preference":
+                self._phase = "awaiting_preference"
+                self._publish(self._prompt_message(cur))
+                return True
+        self._solve_and_run(cur.iteration, stop)
+        with self._lock:
+            cur = self.record.current
+            assert cur is not None
+            if stop.is_set() or not all(t.trial_done for t in cur.trials):
+                return True
+            walking = [i for i, t in enumerate(cur.trials) if t.walked]
+            if len(walking) < 2:
+                self._tell(cur, prefs=[], preference=None, automatic=True)
+                return True
+            cur = self._update_current(
+                cur.model_copy(
+                    update={"phase": "awaiting_preference",
+                            "awaiting_since_unix_s": self.clock()}
+                )
+            )
+            self._phase = "awaiting_preference"
+            if self._on_event is not None:
+                self._on_event("awaiting", self.record)
+            self._publish(self._prompt_message(cur))
+            if self.config.presolve_next:
+                self._presolve(cur)
+            return True
+
+    def _prompt_message(self, it: IterationRecord) -> str:
+        judge = [t.slot for t in it.trials if t.walked]
+        return (
+            f"iteration {it.iteration}: compare gaits {', '.join(judge)} and publish a "
+            f"gaitpref.preference on {self.preference_key}"
+        )
+
+    def _propose(self) -> IterationRecord:
+        rec = self.record
+        learner = self.learner
+        batch = learner.ask()
+        it = IterationRecord(
+            iteration=len(rec.iterations),
+            trials=[
+                TrialRecord(slot=slot_label(i), action=[float(v) for v in a])
+                for i, a in enumerate(batch)
+            ],
+            proposed_at_unix_s=self.clock(),
+        )
+        self._save(
+            rec.model_copy(
+                update={"iterations": [*rec.iterations, it],
+                        "learner_state": learner.state_dict()}
+            ),
+            "proposed",
+        )
+        self._phase = "solving"
+        self._publish(f"iteration {it.iteration}: solving {len(batch)} gaits")
+        return it
+
+    def _trial_command(self, it: IterationRecord, k: int, result: GaitResult,
+                       trial_id: str) -> GaitCommand:
+        t = it.trials[k]
+        return GaitCommand.from_gait_result(
+            result, trial_id=trial_id, n_steps=self.config.trial_steps, gait_id=t.gait_id
+        )
+
+    def _solve_and_run(self, iteration: int, stop: threading.Event) -> None:
+        with self._lock:
+            cur = self.record.current
+            assert cur is not None and cur.iteration == iteration
+            todo = [k for k, t in enumerate(cur.trials) if not t.trial_done]
+            if not todo:
+                return
+            actions = [cur.trials[k].action for k in todo]
+        batch = self.solver.submit(actions)
+        stream = batch.as_completed(timeout_s=self.config.solve_timeout_s)
+        results: dict[int, SolvedGait] = {}
+        exhausted = False
+        for pos, k in enumerate(todo):
+            if stop.is_set():
+                batch.cancel()
+                return
+            while pos not in results and not exhausted:
+                try:
+                    got = next(stream)
+                except StopIteration:
+                    exhausted = True
+                    break
+                except BatchTimeoutError as exc:
+                    exhausted = True
+                    batch.cancel()
+                    self._record_timeouts(todo, results, str(exc))
+                    break
+                results[got.index] = got
+                self._record_solve(todo[got.index], got)
+            with self._lock:
+                cur = self.record.current
+                assert cur is not None
+                t = cur.trials[k]
+                if t.solve_status != "solved" or pos not in results:
+                    continue
+                solved = results[pos]
+            assert solved.result is not None
+            self._run_trial(k, solved.result, stop)
+
+    def _record_timeouts(self, todo: list[int], results: dict[int, SolvedGait],
+                         reason: str) -> None:
+        for pos, k in enumerate(todo):
+            if pos not in results:
+                results[pos] = SolvedGait(pos, None, error=f"solve timed out: {reason}")
+                self._record_solve(k, results[pos])
+
+    def _record_solve(self, k: int, got: SolvedGait) -> None:
+        with self._lock:
+            cur = self.record.current
+            assert cur is not None
+            t = cur.trials[k]
+            r = got.result
+            if got.success:
+                assert r is not None
+                upd: dict[str, Any] = {
+                    "solve_status": "solved", "gait_id": got.gait_id,
+                    "solve_message": r.message, "solve_wall_time_s": r.wall_time_s,
+                    "solve_cache_hit": r.cache_hit, "mcot_planned": r.mcot,
+                }
+            else:
+                msg = got.error or (f"{r.status}: {r.message}" if r is not None else "no result")
+                upd = {
+                    "solve_status": "failed", "solve_message": msg,
+                    "solve_wall_time_s": None if r is None else r.wall_time_s,
+                }
+            trials = list(cur.trials)
+            trials[k] = t.model_copy(update=upd)
+            self._update_current(cur.model_copy(update={"trials": trials}))
+            if self._on_event is not None:
+                self._on_event("solved", self.record)
+            self._publish(f"gait {t.slot} {'solved' if got.success else 'failed to solve'}")
+
+    def _set_trial(self, k: int, **upd: Any) -> TrialRecord:
+        cur = self.record.current
+        assert cur is not None
+        trials = list(cur.trials)
+        trials[k] = trials[k].model_copy(update=upd)
+        self._update_current(cur.model_copy(update={"trials": trials}))
+        return trials[k]
+
+    def _run_trial(self, k: int, result: GaitResult, stop: threading.Event) -> None:
+        last_error = ""
+        while True:
+            with self._lock:
+                cur = self.record.current
+                assert cur is not None
+                t = cur.trials[k]
+                if t.trial_done:
+                    return
+                if t.trial_attempts >= self.config.trial_attempts:
+                    raise ServiceUnavailableError(
+                        f"experiment {self.experiment_id}: gait {t.slot} of iteration "
+                        f"{cur.iteration} got no trial summary in {t.trial_attempts} attempts "
+                        f"({last_error or 'no answer'}). Fix: start the robot bridge and the "
+                        "robot (gaitpref bridge, gaitpref sim-robot), then run the service "
+                        "again: it resumes with this trial"
+                    )
+                tid = f"{self.experiment_id}-i{cur.iteration}-{t.slot}-a{t.trial_attempts}"
+                t = self._set_trial(k, trial_id=tid, trial_attempts=t.trial_attempts + 1)
+                self._phase = "running"
+                self._publish(f"iteration {cur.iteration}: running gait {t.slot} ({tid})")
+                command = self._trial_command(cur, k, result, tid)
+            if stop.is_set():
+                return
+            try:
+                outcome = self.robot.run_trial(command, timeout_s=self.config.trial_timeout_s)
+            except ServiceUnavailableError as exc:
+                last_error = str(exc)
+                log.warning("trial %s: %s", tid, exc)
+                continue
+            with self._lock:
+                if isinstance(outcome, TrialState):
+                    self._set_trial(k, not_run_reason=f"refused: {outcome.reason}")
+                else:
+                    self._set_trial(k, summary=outcome)
+                if self._on_event is not None:
+                    self._on_event("trial", self.record)
+                self._publish(f"gait {t.slot}: trial finished")
+            return
+
+    # ---- preferences -----------------------------------------------------------------------
+    def handle_preference(self, payload: bytes, *, key_expr: str | None = None
+                          ) -> tuple[PreferenceAck, ExperimentError | None]:
+        """Validate one preference message and tell it (never raises on bad input).
+
+        Args:
+            payload: the message bytes (JSON :class:`Preference`).
+            key_expr: the key it arrived on (for the error report).
+
+        Returns:
+            The acknowledgement, and the error report if the message was rejected.
+        """
+        key_expr = key_expr or self.preference_key
+        now = self.clock()
+        message_id: str | None = None
+        iteration: int | None = None
+        try:
+            pref = _parse_preference(payload)
+            message_id, iteration = pref.message_id, pref.iteration
+            with self._lock:
+                if message_id in self.record.applied_message_ids:
+                    return PreferenceAck(
+                        experiment_id=self.experiment_id, message_id=message_id,
+                        iteration=iteration, accepted=True, duplicate=True,
+                        a_star=self._a_star_of(iteration), t_unix_s=now,
+                    ), None
+                cur, feedback = self._check_preference(pref)
+                self._tell(cur, preference=pref, payload=payload, **feedback)
+                a_star = self._a_star_of(iteration)
+            return PreferenceAck(
+                experiment_id=self.experiment_id, message_id=message_id, iteration=iteration,
+                accepted=True, a_star=a_star, t_unix_s=now,
+            ), None
+        except (ServiceUnavailableError, StaleRecordError) as exc:
+            store_err = InputError(
+                "store", f"the preference could not be stored ({exc})",
+                "send the same message again (same message_id) once the store is back",
+            )
+            return self._rejection(store_err, payload, key_expr, now, message_id, iteration)
+        except InputError as exc:
+            return self._rejection(exc, payload, key_expr, now, message_id, iteration)
+
+    def _rejection(self, exc: InputError, payload: bytes, key_expr: str, now: float,
+                   message_id: str | None, iteration: int | None
+                   ) -> tuple[PreferenceAck, ExperimentError]:
+        if message_id is None:
+            message_id, iteration = _salvage_ids(payload)
+        err = ExperimentError(
+            experiment_id=self.experiment_id, key_expr=key_expr, field=exc.field,
+            problem=exc.problem, fix=exc.fix, message_id=message_id,
+            payload_excerpt=repr(payload[:200]), t_unix_s=now,
+        )
+        log.warning("preference rejected: %s", exc)
+        try:
+            self.store.append_log(self.experiment_id, {
+                "kind": "rejected", "t_unix_s": now, "error": err.model_dump(mode="json"),
+                "payload": payload.decode("utf-8", errors="replace")[:10000],
+            })
+        except ServiceUnavailableError:
+            log.exception("could not log the rejected preference")
+        return PreferenceAck(
+            experiment_id=self.experiment_id, message_id=message_id, iteration=iteration,
+            accepted=False, error=err, t_unix_s=now,
+        ), err
+
+    def _a_star_of(self, iteration: int) -> list[float] | None:
+        its = self.record.iterations
+        if 0 <= iteration < len(its):
+            return its[iteration].a_star
+        return None
+
+    def _check_preference(self, pref: Preference) -> tuple[IterationRecord, dict[str, Any]]:
+        if pref.experiment_id != self.experiment_id:
+            raise PreferenceRejectedError(
+                "experiment_id", f"is {pref.experiment_id!r} but this is experiment "
+                f"{self.experiment_id!r}", f"publish on {keys.EXPERIMENTS_PREFIX}/"
+                f"{pref.experiment_id}/preference, or set experiment_id={self.experiment_id!r}",
+            )
+        rec = self.record
+        cur = rec.current
+        if rec.status == "finished":
+            raise PreferenceRejectedError("iteration", "the experiment is finished",
+                                     "start a new experiment")
+        told = cur is not None and (
+            pref.iteration < cur.iteration
+            or (pref.iteration == cur.iteration and cur.phase == "told")
+        )
+        if told:
+            raise PreferenceRejectedError(
+                "iteration", f"iteration {pref.iteration} was already told",
+                "answer the current iteration once the state message shows it awaiting a "
+                "preference",
+            )
+        if cur is None or pref.iteration != cur.iteration or cur.phase != "awaiting_preference":
+            now_it = -1 if cur is None else cur.iteration
+            phase = "proposing" if cur is None else cur.phase
+            raise PreferenceRejectedError(
+                "iteration",
+                f"iteration {pref.iteration} is not awaiting a preference (the experiment is "
+                f"at iteration {now_it}, phase {phase})",
+                "wait for the state message with phase 'awaiting_preference' and answer its "
+                "iteration",
+            )
+        n = len(cur.trials)
+        labels = ", ".join(t.slot for t in cur.trials)
+        judge = [t.slot for t in cur.trials if t.walked]
+        failed = [i for i, t in enumerate(cur.trials) if _failed(t)]
+        prefs: list[tuple[int, int]] = []
+        for k, pair in enumerate(pref.pairs):
+            for role in ("winner", "loser"):
+                label = getattr(pair, role)
+                idx = slot_index(label)
+                field = f"pairs[{k}].{role}"
+                if idx >= n:
+                    raise PreferenceRejectedError(
+                        field, f"slot {label} is not in iteration {cur.iteration} (slots "
+                        f"{labels})", f"use one of the slots {judge}",
+                    )
+                t = cur.trials[idx]
+                if not t.walked and (role == "winner" or not _failed(t)):
+                    raise PreferenceRejectedError(
+                        field, f"gait {label} did not walk ({t.status})",
+                        f"compare only the gaits that walked: {judge} (failed gaits already "
+                        "lose to every walking gait)",
+                    )
+            prefs.append((slot_index(pair.winner), slot_index(pair.loser)))
+        ties: list[tuple[int, int]] | None = None
+        if pref.no_preference:
+            ties = list(combinations([slot_index(s) for s in judge], 2))
+        return cur, {"prefs": prefs, "failed": failed, "ties": ties}
+
+    def _tell(
+        self,
+        cur: IterationRecord,
+        *,
+        prefs: list[tuple[int, int]],
+        failed: list[int] | None = None,
+        ties: list[tuple[int, int]] | None = None,
+        preference: Preference | None,
+        automatic: bool = False,
+        payload: bytes | None = None,
+    ) -> None:
+        """Tell the learner (on a copy), store the record, then adopt the copy."""
+        if failed is None:
+            failed = [i for i, t in enumerate(cur.trials) if _failed(t)]
+        if automatic or (ties is None and not prefs):
+            ties = ties if ties is not None else []
+        learner = LineCoSparNLP.from_state(self.learner.state_dict())
+        try:
+            learner.tell(prefs, failed=failed, ties=ties)
+        except InputError as exc:
+            raise PreferenceRejectedError(
+                f"learner.{exc.field}", exc.problem, exc.fix
+            ) from exc
+        post = learner.posterior()
+        it = cur.model_copy(
+            update={
+                "phase": "told",
+                "told_at_unix_s": self.clock(),
+                "preference": preference,
+                "told": ToldFeedback(prefs=prefs, failed=failed, ties=ties, automatic=automatic),
+                "a_star": [float(v) for v in learner.best()],
+                "a_star_mean": float(post.mean[post.best_index]),
+            }
+        )
+        rec = self.record
+        applied = list(rec.applied_message_ids)
+        entries: list[dict[str, Any]] = []
+        if preference is not None:
+            applied.append(preference.message_id)
+            entries.append({
+                "kind": "accepted", "t_unix_s": self.clock(), "iteration": cur.iteration,
+                "message_id": preference.message_id,
+                "payload": (payload or preference.model_dump_json().encode()).decode(
+                    "utf-8", errors="replace"),
+            })
+        else:
+            entries.append({"kind": "automatic", "t_unix_s": self.clock(),
+                            "iteration": cur.iteration, "failed": failed})
+        self._save(
+            rec.model_copy(
+                update={
+                    "iterations": [*rec.iterations[:-1], it],
+                    "learner_state": learner.state_dict(),
+                    "applied_message_ids": applied,
+                }
+            ),
+            log_entries=entries,
+        )
+        self._learner = learner
+        self._phase = "proposing"
+        self._cancel_presolves(keep=learner)
+        if self._on_event is not None:
+            self._on_event("told", self.record)
+        how = "automatically" if automatic else "from the operator"
+        self._publish(f"iteration {cur.iteration} told {how}; a* = {it.a_star}")
+
+    # ---- pre-solving the next batch --------------------------------------------------------
+    def _presolve(self, cur: IterationRecord) -> None:
+        """Submit the next batch of every single-winner answer and of "no preference"."""
+        judge = [i for i, t in enumerate(cur.trials) if t.walked]
+        failed = [i for i, t in enumerate(cur.trials) if _failed(t)]
+        answers: list[dict[str, Any]] = [
+            {"prefs": [(w, l) for l in judge if l != w], "ties": None} for w in judge
+        ]
+        answers.append({"prefs": [], "ties": list(combinations(judge, 2))})
+        seen: set[tuple[tuple[float, ...], ...]] = set()
+        for ans in answers:
+            clone = LineCoSparNLP.from_state(self.learner.state_dict())
+            try:
+                clone.tell(ans["prefs"], failed=failed, ties=ans["ties"])
+            except InputError:
+                continue
+            nxt = [[float(v) for v in a] for a in clone.ask()]
+            key = tuple(tuple(a) for a in nxt)
+            if key in seen:
+                continue
+            seen.add(key)
+            try:
+                self._presolves.append((nxt, self.solver.submit(nxt)))
+            except ServiceUnavailableError:
+                log.warning("pre-solve of the next batch skipped (workers unreachable)")
+                return
+        log.info("pre-solving %d possible next batches", len(self._presolves))
+
+    def _cancel_presolves(self, *, keep: LineCoSparNLP | None) -> None:
+        if not self._presolves:
+            return
+        wanted: list[list[float]] = []
+        if keep is not None:
+            wanted = [[float(v) for v in a] for a in keep.ask()]
+        for actions, handle in self._presolves:
+            if actions != wanted:
+                try:
+                    handle.cancel()
+                except ServiceUnavailableError:
+                    log.warning("could not revoke a stale pre-solve")
+        self._presolves = []
+
+
+def _failed(t: TrialRecord) -> bool:
+    """A gait that failed to solve or did not walk (fell, aborted)."""
+    return t.solve_status == "failed" or (t.summary is not None and not t.summary.walked)
+
+
+_FIXES = {
+    "experiment_id": "set experiment_id to the experiment's id (letters, digits, '.', '-', '_')",
+    "iteration": "set iteration to the 'iteration' of the state message awaiting a preference",
+    "pairs": "send pairs as a list of {\"winner\": \"A\", \"loser\": \"B\"} with slot letters",
+    "no_preference": "send no_preference=true (and no pairs) when neither gait is better",
+    "schema_name": "set schema_name to 'gaitpref.preference'",
+    "schema_version": "set schema_version to 1",
+    "message_id": "give a unique message_id (1..128 characters) or leave it out",
+}
+
+
+def _parse_preference(payload: bytes) -> Preference:
+    """Parse a preference payload; raise :class:`PreferenceRejectedError` naming the field."""
+    try:
+        return Preference.model_validate_json(payload)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = [str(p) for p in err.get("loc", ())]
+        field = ""
+        for part in loc:
+            field += f"[{part}]" if part.isdigit() else (f".{part}" if field else part)
+        msg = str(err.get("msg", "invalid"))
+        if err.get("type") == "json_invalid":
+            raise PreferenceRejectedError(
+                "payload", f"is not JSON ({msg})", "send one JSON object (a gaitpref.preference)"
+            ) from None
+        if not field:
+            field = "pairs" if "pairs" in msg or "no answer" in msg else "payload"
+            if "compares slot" in msg:
+                field = "pairs"
+        head = loc[0] if loc else field.split(".")[0].split("[")[0]
+        fix = _FIXES.get(head, "send a gaitpref.preference v1 message (shared/schemas/"
+                               "experiment.py; gaitpref experiment schemas)")
+        got = err.get("input")
+        problem = msg if field == "payload" or got is None or isinstance(got, dict) else (
+            f"{msg} (got {got!r:.60})"
+        )
+        raise PreferenceRejectedError(field, problem, fix) from None
+
+
+def _salvage_ids(payload: bytes) -> tuple[str | None, int | None]:
+    """Message id and iteration of a rejected payload, where readable (for the ack)."""
+    import json
+
+    try:
+        data = json.loads(payload)
+    except ValueError:
+        return None, None
+    if not isinstance(data, dict):
+        return None, None
+    mid = data.get("message_id")
+    it = data.get("iteration")
+    return (
+        mid if isinstance(mid, str) else None,
+        it if isinstance(it, int) and not isinstance(it, bool) else None,
+    )

@@ -1,0 +1,131 @@
+"""The zenoh edge of the experiment service: preference intake, acknowledgements, state.
+
+Thin handlers over :class:`services.learner.experiment.ExperimentService` (STYLE.md item 3): a
+preference sample is parsed and handled by the service, the acknowledgement is published on
+``.../ack`` and a rejection also on ``.../errors``; every state change is published on
+``.../state``, which is also a queryable answering the current state. No handler lets an
+exception escape: a malformed message is answered, logged and stored, never a crash.
+
+:func:`run` builds everything from :class:`ExperimentSettings` (Redis store, Celery solve client,
+zenoh session, robot client) and runs the service until stopped.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import TYPE_CHECKING, Any
+
+from services.learner.experiment import EventCallback, ExperimentService
+from services.learner.experiment_settings import ExperimentSettings
+from services.robot_bridge.transport import reliable_publisher
+from shared import keys
+from shared.schemas.experiment import ExperimentRecord, ExperimentState
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger("gaitpref.experiment")
+
+
+class ExperimentNode:
+    """Declares the experiment's zenoh entities on ``session`` and wires them to ``service``.
+
+    Args:
+        session: an open zenoh session (owned by the caller).
+        service: the service; its ``on_state`` is replaced by this node's publisher.
+    """
+
+    def __init__(self, session: zenoh.Session, service: ExperimentService) -> None:
+        self.session = session
+        self.service = service
+        eid = service.experiment_id
+        self.key = {leaf: keys.experiment_key(eid, leaf) for leaf in keys.EXPERIMENT_LEAVES}
+        self._entities: list[Any] = []
+        self._pub_lock = threading.Lock()
+        self.handled = 0
+
+    def start(self) -> ExperimentNode:
+        s, k = self.session, self.key
+        self._pub_state = reliable_publisher(s, k[keys.EXPERIMENT_STATE_LEAF])
+        self._pub_ack = reliable_publisher(s, k[keys.EXPERIMENT_ACK_LEAF], command=True)
+        self._pub_err = reliable_publisher(s, k[keys.EXPERIMENT_ERRORS_LEAF])
+        self._entities += [self._pub_state, self._pub_ack, self._pub_err]
+        self._entities.append(
+            s.declare_subscriber(k[keys.EXPERIMENT_PREFERENCE_LEAF], self._on_preference)
+        )
+        self._entities.append(s.declare_queryable(k[keys.EXPERIMENT_STATE_LEAF], self._on_query))
+        self.service._on_state = self.publish_state
+        return self
+
+    def close(self) -> None:
+        self.service._on_state = None
+        for ent in reversed(self._entities):
+            ent.undeclare()
+        self._entities.clear()
+
+    def __enter__(self) -> ExperimentNode:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def publish_state(self, state: ExperimentState) -> None:
+        with self._pub_lock:
+            self._pub_state.put(state.model_dump_json())
+
+    def _on_preference(self, sample: zenoh.Sample) -> None:
+        try:
+            payload = sample.payload.to_bytes()
+        except Exception:  # an unreadable sample is itself malformed
+            payload = b""
+        try:
+            ack, err = self.service.handle_preference(payload, key_expr=str(sample.key_expr))
+        except Exception:  # a bug must not take the intake down: log and keep serving
+            log.exception("preference handling failed")
+            return
+        self.handled += 1
+        with self._pub_lock:
+            if err is not None:
+                self._pub_err.put(err.model_dump_json())
+            self._pub_ack.put(ack.model_dump_json())
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self.key[keys.EXPERIMENT_STATE_LEAF],
+                        self.service.state().model_dump_json())
+        except Exception:
+            log.exception("state query failed")
+
+
+def run(
+    *,
+    settings: ExperimentSettings,
+    stop: threading.Event | None = None,
+    on_event: EventCallback | None = None,
+) -> ExperimentRecord:
+    """Run the experiment service of ``settings`` until it finishes or ``stop`` is set.
+
+    Raises:
+        ServiceUnavailableError: Redis, the workers or the robot stayed unreachable (run again
+            to resume).
+    """
+    from services.learner.experiment_adapters import CelerySolveClient
+    from services.learner.experiment_store import ExperimentStore
+    from services.robot_bridge.client import RobotClient
+    from services.robot_bridge.transport import open_session
+
+    store = ExperimentStore.from_url(settings.redis_url)
+    solver = CelerySolveClient(settings.worker_settings())
+    with open_session(settings.zenoh) as session, \
+            RobotClient(session, settings.robot_id) as robot:
+        service = ExperimentService(
+            experiment_id=settings.experiment_id,
+            store=store,
+            solver=solver,
+            robot=robot,
+            config=settings.experiment_config(),
+            on_event=on_event,
+        )
+        with ExperimentNode(session, service):
+            return service.run(stop=stop)

@@ -1,0 +1,329 @@
+"""The experiment service core on a real redis-server: preference validation and telling,
+the failed-gait policy, idempotence, atomic storage and resuming.
+
+The experiments here start from stored records (a batch whose trials are done), so the service
+resumes them at the operator prompt; solving and running gaits is covered by
+``tests/integration/test_experiment.py`` and ``tests/e2e/test_loop.py``. The solve client and
+the robot client are the real ones (Celery app, zenoh session), never called by these tests.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import uuid
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+import redis
+
+from services.learner.experiment import ExperimentService, make_learner
+from services.learner.experiment_adapters import CelerySolveClient
+from services.learner.experiment_store import ExperimentStore, StaleRecordError
+from services.learner.linecospar import LineCoSparNLP
+from services.optimizer_worker.settings import WorkerSettings
+from services.robot_bridge.client import RobotClient
+from services.robot_bridge.settings import ZenohSettings
+from services.robot_bridge.transport import open_session
+from shared.action_space import ActionSpace
+from shared.schemas.bridge import TrialSummary
+from shared.schemas.experiment import (
+    ExperimentConfig,
+    ExperimentRecord,
+    ExperimentState,
+    IterationRecord,
+    Preference,
+    PreferencePair,
+    TrialRecord,
+    slot_label,
+)
+
+SPACE = ActionSpace.paper_default()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def robot() -> Iterator[RobotClient]:
+    """A real robot client on a zenoh peer session (no bridge: never asked to run a trial)."""
+    zs = ZenohSettings(mode="peer", listen=[f"tcp/127.0.0.1:{_free_port()}"])
+    with open_session(zs) as session, RobotClient(session, "amber3m-sim") as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def solver(redis_server: str) -> CelerySolveClient:
+    return CelerySolveClient(WorkerSettings(broker_url=redis_server))
+
+
+@pytest.fixture
+def store(redis_server: str) -> ExperimentStore:
+    prefix = f"test:{uuid.uuid4().hex[:8]}"
+    return ExperimentStore(
+        redis.Redis.from_url(redis_server), prefix=prefix, index_key=f"{prefix}:index",
+        connect_timeout_s=1.0,
+    )
+
+
+def summary(trial_id: str, *, walked: bool) -> TrialSummary:
+    return TrialSummary(
+        robot_id="amber3m-sim", model_id="m", trial_id=trial_id,
+        outcome="completed" if walked else "fell", walked=walked, fell=not walked,
+        steps_taken=10 if walked else 2, duration_s=7.0 if walked else 1.5,
+        mean_forward_velocity_mps=0.4 if walked else 0.1, mcot=0.1 if walked else None,
+        tracking_error_rms_rad=0.01, peak_impact_velocity_mps=0.5, frames_received=7000,
+        frames_lost=0,
+    )
+
+
+def seed_experiment(
+    store: ExperimentStore,
+    experiment_id: str,
+    *,
+    outcomes: list[str],
+    phase: str = "awaiting_preference",
+    config: ExperimentConfig | None = None,
+) -> tuple[ExperimentRecord, LineCoSparNLP]:
+    """Store an experiment whose first batch was solved and run.
+
+    ``outcomes`` per slot: ``walked``, ``fell`` or ``solve_failed``.
+    """
+    config = config or ExperimentConfig(n_per_iteration=len(outcomes))
+    learner = make_learner(config, SPACE)
+    batch = learner.ask()
+    trials = []
+    for i, (a, out) in enumerate(zip(batch, outcomes, strict=True)):
+        slot = slot_label(i)
+        tid = f"{experiment_id}-i0-{slot}-a0"
+        if out == "solve_failed":
+            trials.append(TrialRecord(slot=slot, action=a.tolist(), solve_status="failed",
+                                      solve_message="Infeasible_Problem_Detected"))
+        else:
+            trials.append(TrialRecord(
+                slot=slot, action=a.tolist(), solve_status="solved", gait_id=f"g{i}",
+                trial_id=tid, trial_attempts=1, summary=summary(tid, walked=out == "walked"),
+            ))
+    rec = ExperimentRecord(
+        experiment_id=experiment_id, config=config, created_at_unix_s=1.0,
+        updated_at_unix_s=1.0, learner_state=learner.state_dict(),
+        iterations=[IterationRecord(iteration=0, phase=phase, trials=trials,  # type: ignore[arg-type]
+                                    proposed_at_unix_s=1.0)],
+    )
+    return store.save(rec), learner
+
+
+@pytest.fixture
+def service_for(
+    store: ExperimentStore, solver: CelerySolveClient, robot: RobotClient
+) -> Callable[..., tuple[ExperimentService, list[ExperimentState]]]:
+    def make(experiment_id: str) -> tuple[ExperimentService, list[ExperimentState]]:
+        states: list[ExperimentState] = []
+        svc = ExperimentService(
+            experiment_id=experiment_id, store=store, solver=solver, robot=robot,
+            on_state=states.append, clock=lambda: 1000.0,
+        )
+        svc.open()
+        return svc, states
+
+    return make
+
+
+def payload(**fields: Any) -> bytes:
+    base: dict[str, Any] = {"experiment_id": "e1", "iteration": 0,
+                            "pairs": [{"winner": "B", "loser": "A"}]}
+    base.update(fields)
+    return json.dumps({k: v for k, v in base.items() if v is not None}).encode()
+
+
+# ---- store ------------------------------------------------------------------------------------
+
+
+def test_store_round_trip_and_stale_writes(store: ExperimentStore) -> None:
+    rec, _ = seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    assert rec.revision == 1
+    loaded = store.load("e1")
+    assert loaded == rec
+    assert store.ids() == ["e1"]
+    newer = store.save(loaded, log=[{"kind": "x"}])
+    assert newer.revision == 2 and store.log("e1") == [{"kind": "x"}]
+    with pytest.raises(StaleRecordError, match="revision 2 != 1"):
+        store.save(loaded)  # a writer that read revision 1 cannot overwrite revision 2
+    assert store.load("e1") == newer
+    with pytest.raises(StaleRecordError):
+        store.save(rec.model_copy(update={"revision": 0}))  # creating an existing experiment
+
+
+# ---- preferences ------------------------------------------------------------------------------
+
+
+def test_valid_preference_is_told_stored_and_acknowledged(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    rec, learner = seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, states = service_for("e1")
+    prompt = svc.state()
+    assert prompt.phase == "awaiting_preference" and prompt.judge == ["A", "B"]
+    assert prompt.preference_key == "gaitpref/experiments/e1/preference"
+
+    ack, err = svc.handle_preference(payload(message_id="m1", reason="smoother"))
+    assert err is None and ack.accepted and not ack.duplicate and ack.message_id == "m1"
+
+    # an independent learner told the same feedback is in the same state
+    learner.tell([(1, 0)], failed=[], ties=None)
+    stored = store.load("e1")
+    assert stored is not None and stored.revision == rec.revision + 1
+    assert stored.learner_state == json.loads(learner.to_json())
+    it = stored.iterations[0]
+    assert it.phase == "told" and it.preference is not None
+    assert it.preference.reason == "smoother" and it.told is not None
+    assert it.told.prefs == [(1, 0)] and not it.told.automatic
+    assert it.a_star == learner.best().tolist() == ack.a_star
+    assert stored.applied_message_ids == ["m1"]
+    assert [e["kind"] for e in store.log("e1")] == ["accepted"]
+    assert states[-1].phase == "proposing" and states[-1].a_star == it.a_star
+
+    # the same message again: acknowledged as a duplicate, nothing changes
+    ack2, err2 = svc.handle_preference(payload(message_id="m1", reason="smoother"))
+    assert ack2.accepted and ack2.duplicate and err2 is None
+    assert store.load("e1") == stored
+
+
+REJECTIONS = [
+    (b"{not json", "payload"),
+    (b"[1, 2]", "payload"),
+    (payload(iteration=None), "iteration"),
+    (payload(iteration="zero"), "iteration"),
+    (payload(iteration=1), "iteration"),
+    (payload(experiment_id="other"), "experiment_id"),
+    (payload(experiment_id="bad/id"), "experiment_id"),
+    (payload(pairs=[{"winner": "C", "loser": "A"}]), "pairs[0].winner"),
+    (payload(pairs=[{"winner": "A", "loser": "b"}]), "pairs[0].loser"),
+    (payload(pairs=[{"winner": "A"}]), "pairs[0].loser"),
+    (payload(pairs=[{"winner": "A", "loser": "A"}]), "pairs"),
+    (payload(pairs=[]), "pairs"),
+    (payload(no_preference=True), "pairs"),
+    (payload(schema_version=2), "schema_version"),
+    (payload(colour="red"), "colour"),
+]
+
+
+@pytest.mark.parametrize(("raw", "field"), REJECTIONS)
+def test_bad_preference_names_the_field_and_changes_nothing(
+    store: ExperimentStore, service_for: Callable[..., Any], raw: bytes, field: str
+) -> None:
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    before = store.load("e1")
+    learner_before = svc.learner.to_json()
+    ack, err = svc.handle_preference(raw)
+    assert not ack.accepted and err is not None and ack.error == err
+    assert err.field == field, err
+    assert err.fix and err.problem
+    assert store.load("e1") == before
+    assert svc.learner.to_json() == learner_before
+    entries = store.log("e1")
+    assert [e["kind"] for e in entries] == ["rejected"]
+    assert entries[0]["payload"] == raw.decode()
+    # still waiting: a valid answer is accepted afterwards
+    ack, err = svc.handle_preference(payload())
+    assert ack.accepted and err is None
+
+
+def test_a_gait_that_fell_cannot_win_and_loses_by_policy(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    cfg = ExperimentConfig(n_per_iteration=3)
+    _, learner = seed_experiment(store, "e1", outcomes=["fell", "walked", "walked"], config=cfg)
+    svc, _ = service_for("e1")
+    assert svc.state().judge == ["B", "C"]
+    ack, err = svc.handle_preference(payload(pairs=[{"winner": "A", "loser": "B"}]))
+    assert not ack.accepted and err is not None and err.field == "pairs[0].winner"
+    assert "did not walk" in err.problem
+    ack, err = svc.handle_preference(payload(pairs=[{"winner": "C", "loser": "B"}]))
+    assert ack.accepted, err
+    learner.tell([(2, 1)], failed=[0])
+    stored = store.load("e1")
+    assert stored is not None and stored.iterations[0].told is not None
+    assert stored.iterations[0].told.failed == [0]
+    assert stored.learner_state == json.loads(learner.to_json())
+    kinds = [c[3] for c in stored.learner_state["comparisons"]]
+    assert kinds.count("failed") == 2 and kinds.count("preference") == 1
+
+
+def test_no_preference_is_recorded_as_ties(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    ack, err = svc.handle_preference(payload(pairs=None, no_preference=True, reason="same"))
+    assert ack.accepted, err
+    stored = store.load("e1")
+    assert stored is not None
+    told = stored.iterations[0].told
+    assert told is not None and told.prefs == [] and told.ties == [(0, 1)]
+    assert stored.learner_state["ties"] == [[0, 1]]
+    assert stored.learner_state["comparisons"] == []
+
+
+def test_fewer_than_two_walking_gaits_are_told_without_asking(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    cfg = ExperimentConfig(n_per_iteration=2, max_iterations=1)
+    _, learner = seed_experiment(store, "e1", outcomes=["solve_failed", "walked"],
+                                 config=cfg, phase="running")
+    svc, states = service_for("e1")
+    assert svc.advance() is True  # every trial is done: told at once, no solve, no trial
+    stored = store.load("e1")
+    assert stored is not None
+    told = stored.iterations[0].told
+    assert told is not None and told.automatic and told.failed == [0]
+    learner.tell([], failed=[0], ties=[])
+    assert stored.learner_state == json.loads(learner.to_json())
+    assert np.allclose(stored.iterations[0].a_star or [], learner.best())
+    assert svc.advance() is False  # max_iterations reached
+    assert store.load("e1").status == "finished"  # type: ignore[union-attr]
+    assert states[-1].phase == "finished"
+    ack, err = svc.handle_preference(payload())
+    assert not ack.accepted and err is not None and err.field == "iteration"
+
+
+def test_preference_for_a_told_iteration_is_refused(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    assert svc.handle_preference(payload(message_id="first"))[0].accepted
+    ack, err = svc.handle_preference(payload(message_id="second"))
+    assert not ack.accepted and err is not None and err.field == "iteration"
+    assert "already told" in err.problem
+    assert ack.message_id == "second"
+
+
+def test_resumed_service_proposes_the_stored_pending_batch(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    assert svc.handle_preference(payload())[0].accepted
+    expected = LineCoSparNLP.from_state(store.load("e1").learner_state).ask()  # type: ignore[union-attr]
+    # a new service on the same store (a restart) has the same learner and the same next batch
+    svc2, states2 = service_for("e1")
+    assert states2[-1].phase == "proposing" and states2[-1].iterations_done == 1
+    got = svc2.learner.ask()
+    assert all(np.array_equal(a, b) for a, b in zip(got, expected, strict=True))
+
+
+def test_preference_schema_example_and_validation() -> None:
+    p = Preference(experiment_id="e1", iteration=3,
+                   pairs=[PreferencePair(winner="B", loser="A")], reason="smoother")
+    again = Preference.model_validate_json(p.model_dump_json())
+    assert again == p and len(p.message_id) == 32
+    with pytest.raises(ValueError, match="both set"):
+        Preference(experiment_id="e1", iteration=0, no_preference=True,
+                   pairs=[PreferencePair(winner="B", loser="A")])
