@@ -185,6 +185,36 @@ def test_telemetry_burst_at_1khz_real_time_arrives_without_loss(a_star: dict[str
         assert arrivals[-1] - arrivals[0] == pytest.approx(duration_s, abs=0.3)
 
 
+def test_a_slow_telemetry_listener_never_stalls_the_robot(a_star: dict[str, Any]) -> None:
+    """Telemetry is congestion-control DROP: with a listener 20x too slow for it, the robot
+    keeps its real-time pace and the bridge still gets every frame."""
+    duration_s = 2.0
+    with rig("it-slow", real_time_factor=1.0) as r, \
+            open_session(ZenohSettings(mode="client", connect=[r.endpoint])) as slow_session:
+        seen: list[int] = []
+
+        def slow(sample: Any) -> None:
+            seen.append(decode_telemetry(sample.payload.to_bytes()).seq0)
+            time.sleep(0.2)  # 20 x the 10 ms between batches
+
+        sub = slow_session.declare_subscriber(
+            keys.robot_key("it-slow", keys.ROBOT_TELEMETRY_LEAF), slow
+        )
+        time.sleep(0.2)
+        try:
+            cmd = command_from_released(a_star, trial_id="slow-1", n_steps=None,
+                                        duration_s=duration_s)
+            t0 = time.monotonic()
+            summary = r.client.run_trial(cmd, timeout_s=30)
+            wall = time.monotonic() - t0
+        finally:
+            sub.undeclare()
+        assert isinstance(summary, TrialSummary) and summary.walked
+        assert summary.frames_received == 2000 and summary.frames_lost == 0
+        assert wall < duration_s + 1.0  # not slowed down to the listener's pace (~20 s)
+        assert 0 < len(seen) < 200 / 4  # the slow listener got some batches, far from all
+
+
 def test_emergency_stop_stops_the_robot_at_once(a_star: dict[str, Any]) -> None:
     with rig("it-estop", real_time_factor=1.0) as r:
         cmd = command_from_released(a_star, trial_id="estop-1", n_steps=200)
