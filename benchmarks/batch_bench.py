@@ -3,8 +3,10 @@
 Starts its own ``redis-server`` on a free loopback port and real ``gaitpref worker``
 subprocesses, then in one run:
 
-1. solves the same 8 grid gaits with 1 worker process, then (cache flushed) with 2: speedup of
-   the batch wall time (warm starts off in both, so each solve is the same work);
+1. solves the same 8 seeded grid gaits with 1 worker process, then (cache flushed) with 2,
+   interleaved ``--repeats`` times: speedup of the median batch wall time (warm starts off in
+   both, so each solve is the same work). The load average before each run is printed: on a
+   shared machine other processes take cores from the 2-process run;
 2. sends 40 requests for cached gaits through a worker one at a time (client-side lookup off):
    the submit-to-result latency of a task that does no solve is the per-task queue overhead
    (publish, broker round trip, the worker's cache GET, JSON (de)serialization, result store and
@@ -110,6 +112,22 @@ def stop(proc: subprocess.Popen[bytes]) -> None:
             proc.wait()
 
 
+def group_cpu_s(pgid: int) -> float:
+    """CPU time [s] (user + system) of the live processes in process group ``pgid`` (Linux)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:  # fields[2] = pgrp (after state, ppid)
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / tick
+
+
 def median(xs: list[float]) -> float:
     return statistics.median(xs) if xs else float("nan")
 
@@ -120,6 +138,7 @@ def main() -> None:
     ap.add_argument("--gaits", type=int, default=8)
     ap.add_argument("--latency-samples", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=2, help="interleaved 1-/2-process runs")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON too")
     args = ap.parse_args()
 
@@ -138,26 +157,41 @@ def main() -> None:
     app = make_app(settings)
     figures: dict[str, float] = {}
     try:
-        walls: dict[int, float] = {}
+        walls: dict[int, list[float]] = {1: [], 2: []}
+        cores: dict[int, list[float]] = {1: [], 2: []}
+        cpu_s: dict[int, list[float]] = {1: [], 2: []}
         solve_times: list[float] = []
         successes: dict[int, int] = {}
-        for n_proc in (1, 2):
-            client.delete(*client.keys("gaitpref:gait:*") or ["-"])
-            worker = start_worker(
-                url, concurrency=n_proc, options=options, log=tmp / f"w{n_proc}.log", warm=False
-            )
-            try:
-                t0 = time.perf_counter()
-                outcomes = submit_batch(actions, app=app).results(timeout_s=1800)
-                walls[n_proc] = time.perf_counter() - t0
-            finally:
-                stop(worker)
-            successes[n_proc] = sum(o.success for o in outcomes)
-            solve_times += [o.result.wall_time_s for o in outcomes if o.result is not None]
-            print(f"{n_proc} worker process(es): {args.gaits} gaits in {walls[n_proc]:.2f} s "
-                  f"({successes[n_proc]}/{args.gaits} converged)")
-        speedup = walls[1] / walls[2]
-        figures.update(wall_1proc_s=walls[1], wall_2proc_s=walls[2], speedup=speedup)
+        outcomes = []
+        for rep in range(args.repeats):
+            for n_proc in (1, 2):  # interleaved, so a change in the machine's load hits both
+                client.delete(*client.keys("gaitpref:gait:*") or ["-"])
+                worker = start_worker(
+                    url, concurrency=n_proc, options=options,
+                    log=tmp / f"w{n_proc}-{rep}.log", warm=False,
+                )
+                load = os.getloadavg()[0]
+                try:
+                    cpu0 = group_cpu_s(worker.pid)
+                    t0 = time.perf_counter()
+                    outcomes = submit_batch(actions, app=app).results(timeout_s=1800)
+                    wall = time.perf_counter() - t0
+                    cpu = group_cpu_s(worker.pid) - cpu0
+                finally:
+                    stop(worker)
+                cores[n_proc].append(cpu / wall)
+                cpu_s[n_proc].append(cpu)
+                walls[n_proc].append(wall)
+                successes[n_proc] = sum(o.success for o in outcomes)
+                solve_times += [o.result.wall_time_s for o in outcomes if o.result is not None]
+                print(f"run {rep + 1}: {n_proc} worker process(es): {args.gaits} gaits in "
+                      f"{wall:.2f} s ({successes[n_proc]}/{args.gaits} converged, "
+                      f"{cpu / wall:.2f} cores obtained, load average before {load:.2f})")
+        wall1, wall2 = median(walls[1]), median(walls[2])
+        speedup = wall1 / wall2
+        figures.update(wall_1proc_s=wall1, wall_2proc_s=wall2, speedup=speedup,
+                       cores_obtained_2proc=median(cores[2]),
+                       cpu_s_per_gait=median(cpu_s[1] + cpu_s[2]) / args.gaits)
 
         # Queue overhead and cache hits (the 2-process run left the gaits cached).
         worker = start_worker(url, concurrency=1, options=options, log=tmp / "w_lat.log",
@@ -196,12 +230,14 @@ def main() -> None:
             cache_hit_median_ms=1e3 * median(hits),
             solve_median_s=median(solve_times),
         )
-        per_core = args.gaits / walls[2] / 2 * 3600
+        per_core = 3600 / figures["cpu_s_per_gait"]
         figures["gaits_per_core_hour"] = per_core
 
         print()
         print(f"{'figure':<44}{'measured':>12}{'target':>12}")
         print(f"{'speedup 2 vs 1 worker process':<44}{speedup:>11.2f}x{'>= 1.8x':>12}")
+        print(f"{'batch wall time, 1 / 2 processes (median) [s]':<44}"
+              f"{wall1:>6.2f}/{wall2:<5.2f}{'':>12}")
         print(f"{'median solve time [s]':<44}{median(solve_times):>12.3f}{'':>12}")
         print(f"{'per-task queue overhead, median [ms]':<44}"
               f"{1e3 * median(overhead):>12.1f}{'<= 10':>12}")
@@ -209,6 +245,8 @@ def main() -> None:
               f"{1e3 * amortized:>12.1f}{'':>12}")
         print(f"{'cache-hit latency (client lookup), median [ms]':<44}"
               f"{1e3 * median(hits):>12.1f}{'<= 50':>12}")
+        print(f"{'  cores the 2-process run obtained (median)':<44}"
+              f"{median(cores[2]):>12.2f}{'2.00':>12}")
         print(f"{'throughput per core [gaits/h] (n_nodes=' + str(args.n_nodes) + ')':<44}"
               f"{per_core:>12.0f}{'':>12}")
         if args.json:
