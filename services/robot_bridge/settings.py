@@ -92,7 +92,6 @@ class SimRobotSettings(BaseSettings):
     #: Telemetry frames per zenoh message (10 = 100 messages/s at 1 kHz).
     frames_per_batch: Annotated[int, Field(ge=1, le=1000)] = 10
     sim: SimOptions = Field(default_factory=SimOptions)
-    random_seed: int = 0
 
     @property
     def zenoh(self) -> ZenohSettings:

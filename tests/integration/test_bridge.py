@@ -303,6 +303,12 @@ def test_gait_for_another_model_is_refused_with_a_reason(a_star: dict[str, Any])
             lambda: next((e for e in r.client.errors if e.trial_id == "model-1"), None), 5
         )
         assert err.source == "bridge" and err.key_expr.endswith("/gait")
+        # defence in depth: the controller itself refuses it too, if sent straight to it
+        r.client.put_raw(keys.ROBOT_GAIT_LEAF, cmd.model_dump_json().encode())
+        err_robot = r.client.wait_for(
+            lambda: next((e for e in r.client.errors if e.source == "robot"), None), 5
+        )
+        assert err_robot.trial_id == "model-1" and "model" in err_robot.reason
         assert r.robot is not None and r.robot.trials_run == 0
 
 
