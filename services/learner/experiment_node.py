@@ -14,18 +14,29 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import TYPE_CHECKING, Any
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from services.learner.experiment import EventCallback, ExperimentService
 from services.learner.experiment_settings import ExperimentSettings
 from services.robot_bridge.transport import reliable_publisher
 from shared import keys
-from shared.schemas.experiment import ExperimentRecord, ExperimentState
+from shared.errors import ServiceUnavailableError
+from shared.schemas.experiment import (
+    ExperimentError,
+    ExperimentRecord,
+    ExperimentState,
+    Preference,
+    PreferenceAck,
+)
 
 if TYPE_CHECKING:
     import zenoh
 
 log = logging.getLogger("gaitpref.experiment")
+
+T = TypeVar("T")
 
 
 class ExperimentNode:
@@ -129,3 +140,119 @@ def run(
         )
         with ExperimentNode(session, service):
             return service.run(stop=stop)
+
+
+class ExperimentClient:
+    """An operator's client of one experiment: watch its state, send preferences, get acks.
+
+    Args:
+        session: an open zenoh session (owned by the caller).
+        experiment_id: the experiment.
+    """
+
+    def __init__(self, session: zenoh.Session, experiment_id: str) -> None:
+        self.session = session
+        self.experiment_id = experiment_id
+        self.key = {leaf: keys.experiment_key(experiment_id, leaf)
+                    for leaf in keys.EXPERIMENT_LEAVES}
+        self.states: list[ExperimentState] = []
+        self.acks: list[PreferenceAck] = []
+        self.errors: list[ExperimentError] = []
+        self._cond = threading.Condition()
+        self._entities: list[Any] = []
+        self._state_listeners: list[Callable[[ExperimentState], None]] = []
+
+    def start(self) -> ExperimentClient:
+        s, k = self.session, self.key
+        self._pub = reliable_publisher(s, k[keys.EXPERIMENT_PREFERENCE_LEAF], command=True)
+        self._entities.append(self._pub)
+        for leaf, model, store in (
+            (keys.EXPERIMENT_STATE_LEAF, ExperimentState, self.states),
+            (keys.EXPERIMENT_ACK_LEAF, PreferenceAck, self.acks),
+            (keys.EXPERIMENT_ERRORS_LEAF, ExperimentError, self.errors),
+        ):
+            self._entities.append(s.declare_subscriber(k[leaf], self._store(model, store)))
+        return self
+
+    def close(self) -> None:
+        for ent in reversed(self._entities):
+            ent.undeclare()
+        self._entities.clear()
+
+    def __enter__(self) -> ExperimentClient:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def on_state(self, fn: Callable[[ExperimentState], None]) -> None:
+        """Call ``fn`` with every state message (from zenoh's receive thread)."""
+        self._state_listeners.append(fn)
+
+    def _store(self, model: Any, store: list[Any]) -> Callable[[Any], None]:
+        def handler(sample: Any) -> None:
+            try:
+                msg = model.model_validate_json(sample.payload.to_bytes())
+            except ValueError:
+                return
+            with self._cond:
+                store.append(msg)
+                self._cond.notify_all()
+            if isinstance(msg, ExperimentState):
+                for fn in self._state_listeners:
+                    fn(msg)
+
+        return handler
+
+    def query_state(self, *, timeout_s: float = 5.0) -> ExperimentState | None:
+        """The service's current state (zenoh ``get`` on the state key), or None if no reply."""
+        for reply in self.session.get(self.key[keys.EXPERIMENT_STATE_LEAF], timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    return ExperimentState.model_validate_json(reply.ok.payload.to_bytes())
+                except ValueError:
+                    continue
+        return None
+
+    def wait_for(self, predicate: Callable[[], T | None], timeout_s: float) -> T:
+        """Block until ``predicate()`` returns something other than None.
+
+        Raises:
+            ServiceUnavailableError: if it does not within ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                got = predicate()
+                if got is not None:
+                    return got
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ServiceUnavailableError(
+                        f"experiment {self.experiment_id}: no answer within {timeout_s:g} s. "
+                        "Fix: check that the experiment service runs (gaitpref experiment run) "
+                        "and that both join the same zenoh router (--connect)"
+                    )
+                self._cond.wait(left)
+
+    def wait_state(self, predicate: Callable[[ExperimentState], bool], *,
+                   timeout_s: float = 60.0) -> ExperimentState:
+        """The first state message (received so far or later) that satisfies ``predicate``."""
+        return self.wait_for(lambda: next((s for s in self.states if predicate(s)), None),
+                             timeout_s)
+
+    def send_raw(self, payload: bytes) -> None:
+        """Publish raw bytes on the preference key (for protocol tests)."""
+        self._pub.put(payload)
+
+    def prefer(self, preference: Preference, *, timeout_s: float = 10.0) -> PreferenceAck:
+        """Publish ``preference`` and wait for the service's acknowledgement.
+
+        Raises:
+            ServiceUnavailableError: no acknowledgement within ``timeout_s``.
+        """
+        pref = preference.model_copy(update={"sent_at_unix_s": time.time()})
+        self._pub.put(pref.model_dump_json())
+        mid = pref.message_id
+        return self.wait_for(lambda: next((a for a in self.acks if a.message_id == mid), None),
+                             timeout_s)
