@@ -45,6 +45,9 @@ def _register() -> None:
     from services.robot_bridge import commands as bridge_commands
 
     bridge_commands.register(app)
+    from services.learner import commands as learner_commands
+
+    learner_commands.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:
