@@ -89,20 +89,40 @@ def method_configs(space: ActionSpace, ablation: bool) -> dict[str, LearnerConfi
         "random": LearnerConfig(acquisition="random", name="random"),
     }
     if ablation:
-        fit = LearnerConfig(
-            name="paper+fit", line_kind="paper", snap_to_grid=False, n_lines=1
+        # the chain from the paper to the default, one change at a time ...
+        d = LearnerConfig()
+        fit = d.model_copy(
+            update={"name": "A:paper+fit", "line_kind": "paper", "snap_to_grid": False,
+                    "n_lines": 1, "thompson_temperature": 1.0}
         )
-        iso = fit.model_copy(update={"name": "+iso_lines", "line_kind": "isotropic",
-                                     "snap_to_grid": True})
-        multi = iso.model_copy(update={"name": "+3_lines", "n_lines": 3})
-        lcb = multi.model_copy(update={"name": "+lcb_best", "best_rule": "lcb"})
-        out.update({c.name: c for c in (fit, iso, multi, lcb)})
+        iso = fit.model_copy(
+            update={"name": "B:A+iso_lines", "line_kind": "isotropic", "snap_to_grid": True}
+        )
+        multi = iso.model_copy(update={"name": "C:B+5_lines", "n_lines": 5})
+        # (C + thompson_temperature 0.2 = the default)
+        # ... and alternatives measured on top of the default but not adopted
+        alts = [
+            d.model_copy(update={"name": "alt:lcb_best", "best_rule": "lcb"}),
+            d.model_copy(update={"name": "alt:probable", "best_rule": "probable"}),
+            d.model_copy(update={"name": "alt:incumbent", "batch_rule": "incumbent"}),
+            d.model_copy(update={"name": "alt:grad_line", "gradient_line": True}),
+            d.model_copy(update={"name": "alt:50_random", "n_random_candidates": 50}),
+        ]
+        out.update({c.name: c for c in (fit, iso, multi, *alts)})
     return out
 
 
 def run_one(
-    space: ActionSpace, cfg: LearnerConfig, util: Utility, seed: int, iters: int, sigma_op: float
+    space: ActionSpace,
+    cfg: LearnerConfig,
+    util: Utility,
+    seed: int,
+    iters: int,
+    sigma_op: float,
+    *,
+    coin_flips: bool = False,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One learning run; ``coin_flips`` makes the operator answer at random (timing)."""
     learner = LineCoSparNLP(space, n_per_iteration=2, random_seed=seed, config=cfg)
     op_rng = np.random.default_rng(10_000 + seed)
     best_u = np.empty(iters)
@@ -113,7 +133,7 @@ def run_one(
         batch = learner.ask()
         t1 = time.perf_counter()
         u = util(np.asarray(batch))
-        p = ndtr((u[0] - u[1]) / (np.sqrt(2.0) * sigma_op))
+        p = 0.5 if coin_flips else ndtr((u[0] - u[1]) / (np.sqrt(2.0) * sigma_op))
         pref = [(0, 1)] if op_rng.random() < p else [(1, 0)]
         t2 = time.perf_counter()
         learner.tell(pref)
@@ -211,13 +231,20 @@ def _plots(
 
 
 def _timing(space: ActionSpace, n_iter: int, sigma_op: float) -> None:
-    util = make_utility("bump", space, np.random.default_rng(123))
-    _, _, t = run_one(space, LearnerConfig(), util, 123, n_iter, sigma_op)
-    print(f"\nask()+tell() wall time of the default (1 thread), iterations 1..{n_iter}:")
-    for lo, hi in ((41, 60), (91, 110), (181, 200)):
-        if hi <= n_iter:
-            w = 1e3 * t[lo - 1 : hi]
-            print(f"  iterations {lo}-{hi}: median {np.median(w):6.1f} ms, max {w.max():6.1f} ms")
+    """ask()+tell() wall time, hyperparameter fitting included, 3 seeds per operator."""
+    print(f"\nask()+tell() wall time of the default (1 thread), iterations 1..{n_iter}, 3 seeds:")
+    for label, coin in (("bump operator", False), ("coin-flip operator", True)):
+        ts = []
+        for seed in (123, 124, 125):
+            util = make_utility("bump", space, np.random.default_rng(seed))
+            ts.append(run_one(space, LearnerConfig(), util, seed, n_iter, sigma_op,
+                              coin_flips=coin)[2])
+        t = np.array(ts)
+        for c in (10, 50, 100, 200):
+            if c <= n_iter:
+                w = 1e3 * t[:, max(0, c - 6) : c + 5].ravel()  # iterations c-5 .. c+5
+                print(f"  {label:18s} iteration {c:3d}: median {np.median(w):6.1f} ms, "
+                      f"max {w.max():6.1f} ms")
 
 
 if __name__ == "__main__":

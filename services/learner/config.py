@@ -54,9 +54,12 @@ class LearnerConfig(BaseModel):
             (global exploration beyond the lines; 0 = the paper).
         line_anchor_lag: lines through ``a*_{i-lag}`` (1 = the paper; 2 = the original
             LineCoSpar with a buffer).
-        best_rule: ``"mean"`` (argmax of the posterior mean over executed actions) or ``"lcb"``
-            (argmax of mean - ``best_lcb_beta`` * sd).
+        best_rule: ``"mean"`` (argmax of the posterior mean over executed actions), ``"lcb"``
+            (argmax of mean - ``best_lcb_beta`` * sd) or ``"probable"`` (the executed action
+            most often best in ``best_draws`` posterior draws).
         best_lcb_beta: uncertainty penalty of the ``"lcb"`` rule.
+        best_draws: posterior draws of the ``"probable"`` rule (own generator seeded by
+            ``(random_seed, iteration)``, so ``best()`` is reproducible).
         acquisition: ``"lines"`` (Thompson self-sparring over lines and executed actions) or
             ``"random"`` (uniformly random distinct grid actions: a baseline).
         batch_rule: ``"self_sparring"`` (every action of the batch is a Thompson argmax, the
@@ -90,8 +93,9 @@ class LearnerConfig(BaseModel):
     gradient_line: bool = False
     n_random_candidates: Annotated[int, Field(ge=0)] = 0
     line_anchor_lag: Annotated[int, Field(ge=1, le=2)] = 1
-    best_rule: Literal["mean", "lcb"] = "mean"
+    best_rule: Literal["mean", "lcb", "probable"] = "mean"
     best_lcb_beta: Annotated[float, Field(ge=0.0)] = 1.0
+    best_draws: Annotated[int, Field(ge=1)] = 256
     acquisition: Literal["lines", "random"] = "lines"
     batch_rule: Literal["self_sparring", "incumbent"] = "self_sparring"
     thompson_temperature: Annotated[float, Field(gt=0.0)] = 0.2

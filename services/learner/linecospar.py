@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.linalg import solve_triangular
 
 from services.learner.config import LearnerConfig
 from services.learner.feedback import FeedbackPolicy, parse_feedback
@@ -174,6 +175,15 @@ class LineCoSparNLP:
         if self.config.best_rule == "lcb":
             sd = np.sqrt(np.clip(np.diag(post.covariance()), 0.0, None))
             return int(np.argmax(post.mean - self.config.best_lcb_beta * sd))
+        if self.config.best_rule == "probable":
+            # Sigma = L B^{-1} L^T = F F^T with F = L L_B^{-T}
+            F = solve_triangular(post.chol_b, post.chol_k.T, lower=True).T
+            rng = np.random.default_rng([self.random_seed, self._iteration])
+            xi = rng.standard_normal((F.shape[1], self.config.best_draws))
+            draws = post.mean[:, None] + F @ xi
+            wins = np.bincount(np.argmax(draws, axis=0), minlength=post.mean.size)
+            top = np.flatnonzero(wins == wins.max())
+            return int(top[np.argmax(post.mean[top])])
         return int(np.argmax(post.mean))
 
     def _index_of(self, action: FloatArray) -> int | None:

@@ -212,3 +212,23 @@ def test_random_acquisition_baseline() -> None:
     cfg = LearnerConfig(acquisition="random")
     learner = run(LineCoSparNLP(SPACE, random_seed=10, config=cfg), 3)
     assert all(SPACE.is_on_grid(a) for a in learner.posterior().actions)
+
+
+@pytest.mark.parametrize("rule", ["lcb", "probable"])
+def test_uncertainty_aware_best_rules(rule: str) -> None:
+    cfg = LearnerConfig(best_rule=rule)  # type: ignore[arg-type]
+    learner = run(LineCoSparNLP(SPACE, random_seed=11, config=cfg), 8)
+    post = learner.posterior()
+    sd = np.sqrt(np.diag(post.cov))
+    if rule == "lcb":
+        assert post.best_index == int(np.argmax(post.mean - cfg.best_lcb_beta * sd))
+    # a well-supported action: never one that was never preferred
+    i = post.best_index
+    state = learner.state_dict()
+    assert any(c[0] == i for c in state["comparisons"])
+    np.testing.assert_array_equal(learner.best(), post.actions[i])
+    # reproducible after a JSON round trip
+    restored = LineCoSparNLP.from_json(learner.to_json())
+    restored.tell(answer(restored.ask()))
+    learner.tell(answer(learner.ask()))
+    np.testing.assert_array_equal(learner.best(), restored.best())
