@@ -252,7 +252,11 @@ class ExperimentClient:
             ServiceUnavailableError: no acknowledgement within ``timeout_s``.
         """
         pref = preference.model_copy(update={"sent_at_unix_s": time.time()})
+        with self._cond:
+            n_before = len(self.acks)
         self._pub.put(pref.model_dump_json())
         mid = pref.message_id
-        return self.wait_for(lambda: next((a for a in self.acks if a.message_id == mid), None),
-                             timeout_s)
+        return self.wait_for(
+            lambda: next((a for a in self.acks[n_before:] if a.message_id == mid), None),
+            timeout_s,
+        )
