@@ -161,6 +161,13 @@ class BatchHandle:
         #: Times pending tasks were published again after a broker restart.
         self.resubmissions = 0
         self._pubsub: Any = None
+        backend = app.backend
+        self._key_of = {t: backend.get_key_for_task(t) for t in self.task_ids if t is not None}
+        self._index_of_key = {
+            bytes(self._key_of[t]): i for i, t in enumerate(self.task_ids) if t is not None
+        }
+        # Subscribe before the tasks are published, so no result can slip past unnoticed.
+        self._subscribe()
         for outcome in done.values():
             self._complete(outcome)
 
@@ -210,7 +217,7 @@ class BatchHandle:
         pending = [i for i in self.pending if self.task_ids[i] is not None]
         if pending and not self._cancelled:
             backend = self.app.backend
-            keys = [backend.get_key_for_task(self.task_ids[i]) for i in pending]
+            keys = [self._key_of[t] for i in pending if (t := self.task_ids[i]) is not None]
             try:
                 raws = self._backend_client.mget(keys)
             except _UNAVAILABLE_ERRORS:
@@ -262,9 +269,17 @@ class BatchHandle:
         """
         deadline = None if timeout_s is None else self._clock() + timeout_s
         yield from self._report_new()
+        last_poll: float | None = None
         while len(self._reported) < len(self.requests) and not self._cancelled:
-            new = self.poll(deadline=deadline)
-            yield from new
+            now = self._clock()
+            if (
+                last_poll is None
+                or self._pubsub is None
+                or now - last_poll >= self.settings.poll_interval_s
+            ):
+                # The backstop: notifications can be missed (a reconnect, a broker restart).
+                yield from self.poll(deadline=deadline)
+                last_poll = now
             if len(self._reported) >= len(self.requests):
                 break
             if deadline is not None and self._clock() >= deadline:
@@ -273,8 +288,11 @@ class BatchHandle:
                     f"{timeout_s:g} s (indices {self.pending[:10]}). Fix: start more workers "
                     "(gaitpref worker), raise the timeout, or cancel() the batch"
                 )
-            if not new:
-                self._idle(self.settings.poll_interval_s)
+            wait_s = self.settings.poll_interval_s
+            if deadline is not None:
+                wait_s = max(0.0, min(wait_s, deadline - self._clock()))
+            self._idle(wait_s)
+            yield from self._report_new()
         self.close()
 
     # ---- result notifications ------------------------------------------------------------------
@@ -286,23 +304,36 @@ class BatchHandle:
             return
         try:
             pubsub = self._backend_client.pubsub(ignore_subscribe_messages=True)
-            pubsub.subscribe(*[self.app.backend.get_key_for_task(t) for t in ids])
+            pubsub.subscribe(*[self._key_of[t] for t in ids])
         except _UNAVAILABLE_ERRORS:
             return
         self._pubsub = pubsub
 
     def _idle(self, timeout_s: float) -> None:
-        """Wait up to ``timeout_s`` for a result notification (polling is the backstop)."""
+        """Wait up to ``timeout_s`` for result notifications; take the results they carry."""
         if self._pubsub is None:
             self._subscribe()
         if self._pubsub is None:
             self._sleep(timeout_s)
             return
         try:
-            self._pubsub.get_message(timeout=timeout_s)
+            message = self._pubsub.get_message(timeout=timeout_s)
+            while message is not None:
+                self._on_message(message)
+                message = self._pubsub.get_message(timeout=0.0)
         except _UNAVAILABLE_ERRORS:
             self._close_pubsub()
             self._sleep(min(timeout_s, 0.1))
+
+    def _on_message(self, message: dict[str, Any]) -> None:
+        if message.get("type") != "message":
+            return
+        index = self._index_of_key.get(bytes(message["channel"]))
+        if index is None or index in self._done:
+            return
+        outcome = self._outcome_from_meta(index, self.app.backend.decode_result(message["data"]))
+        if outcome is not None:
+            self._complete(outcome)
 
     def _close_pubsub(self) -> None:
         if self._pubsub is not None:
@@ -439,10 +470,7 @@ def submit_batch(
         tid = str(uuid.uuid4())
         task_ids[i] = tid
         sigs.append(task.s(r.model_dump(mode="json")).set(task_id=tid))
-    if sigs:
-        job = group(sigs)
-        backoff(lambda: job.apply_async(retry=False))
-    return BatchHandle(
+    handle = BatchHandle(
         app=app,
         settings=settings,
         requests=requests,
@@ -455,3 +483,11 @@ def submit_batch(
         clock=clock,
         sleep=sleep,
     )
+    if sigs:
+        job = group(sigs)
+        try:
+            backoff(lambda: job.apply_async(retry=False))
+        except ServiceUnavailableError:
+            handle.close()
+            raise
+    return handle
