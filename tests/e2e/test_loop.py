@@ -1,0 +1,216 @@
+"""The whole product loop on one machine, every service its own process, as deployed.
+
+* ``redis-server`` (broker, result backend, gait cache, experiment records) on a free port;
+* one Celery optimizer worker subprocess (``OMP_NUM_THREADS=1``, the default solver options);
+* ``gaitpref bridge`` (a zenoh router on a free loopback port, multicast scouting off) and
+  ``gaitpref sim-robot`` (the simulated AMBER-3M, as fast as the CPU allows) subprocesses;
+* ``gaitpref experiment run`` (the experiment service) subprocess;
+* a simulated operator with a hidden utility answering over zenoh from this process, and one
+  iteration answered by the operator CLI ``gaitpref prefer``.
+
+Three iterations end to end; the stored record is then replayed into an independent learner,
+which must propose the same batches and reach the same state: the record holds the whole
+experiment.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services.learner.experiment import make_learner
+from services.learner.experiment_demo import (
+    HiddenUtility,
+    SimulatedOperator,
+    WorkerSubprocess,
+    free_port,
+)
+from services.learner.experiment_node import ExperimentClient
+from services.learner.experiment_store import ExperimentStore
+from services.robot_bridge.settings import ZenohSettings
+from services.robot_bridge.transport import open_session
+from shared import keys
+from shared.action_space import ActionSpace
+from shared.schemas.experiment import ExperimentState, Preference
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(300)]
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+ITERATIONS = 3
+#: The iteration answered with ``gaitpref prefer`` (the first prompt from this one on).
+CLI_FROM_ITERATION = 1
+
+
+class Proc:
+    """A ``python -m services.cli ...`` subprocess with its log, stopped by pid."""
+
+    def __init__(self, name: str, args: list[str], logdir: Path) -> None:
+        self.log_path = logdir / f"{name}.log"
+        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+                   PYTHONUNBUFFERED="1")
+        with self.log_path.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", *args], cwd=REPO_ROOT, env=env,
+                stdout=log, stderr=subprocess.STDOUT,
+            )
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.kill(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout=10)
+
+
+def wait_alive(session: Any, robot_id: str, *, timeout_s: float = 60.0) -> None:
+    """Wait for the liveliness tokens of the bridge and the robot."""
+    want = {keys.robot_key(robot_id, keys.ALIVE_BRIDGE_LEAF),
+            keys.robot_key(robot_id, keys.ALIVE_ROBOT_LEAF)}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        replies = session.liveliness().get(f"{keys.ROBOTS_PREFIX}/{robot_id}/alive/**",
+                                           timeout=1.0)
+        found = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+        if want <= found:
+            return
+        time.sleep(0.2)
+    raise TimeoutError(f"bridge/robot {robot_id} not alive after {timeout_s} s")
+
+
+def open_client_session(endpoint: str, *, timeout_s: float = 60.0) -> Any:
+    """A zenoh client session of the router at ``endpoint`` (retried while it starts)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_session(ZenohSettings(mode="client", connect=[endpoint]))
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+@pytest.fixture
+def logdir(tmp_path: Path) -> Iterator[Path]:
+    yield tmp_path
+
+
+def test_preference_loop_end_to_end(redis_server: str, logdir: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robot_id = f"e2e-{os.getpid()}"
+    eid = f"e2e-{os.getpid()}"
+    store = ExperimentStore.from_url(redis_server)
+    space = ActionSpace.paper_default()
+    utility = HiddenUtility(space, random_seed=7)
+    cli_prompts: queue.Queue[ExperimentState] = queue.Queue()
+
+    def answer(state: ExperimentState) -> Preference | None:
+        if state.iteration >= CLI_FROM_ITERATION and cli_prompts.empty() and not cli_done:
+            cli_prompts.put(state)
+            return None
+        return operator.judge(state)
+
+    cli_done: list[int] = []
+    with ExitStack() as stack:
+        worker = WorkerSubprocess(redis_server, logdir / "worker.log").start()
+        stack.callback(worker.stop)
+        bridge = Proc("bridge", ["bridge", "--robot-id", robot_id, "--listen", endpoint],
+                      logdir)
+        stack.callback(bridge.stop)
+        robot = Proc("robot", ["sim-robot", "--robot-id", robot_id, "--connect", endpoint,
+                               "--real-time-factor", "0"], logdir)
+        stack.callback(robot.stop)
+        session = stack.enter_context(open_client_session(endpoint))
+        wait_alive(session, robot_id)
+        worker.wait_ready()
+        client = stack.enter_context(ExperimentClient(session, eid))
+        operator = stack.enter_context(
+            SimulatedOperator(client, utility, random_seed=3, answer=answer))
+        t0 = time.monotonic()
+        service = Proc("service", [
+            "experiment", "run", "--id", eid, "--redis", redis_server,
+            "--broker", redis_server, "--connect", endpoint, "--robot-id", robot_id,
+            "--iterations", str(ITERATIONS), "--trial-steps", "8", "--seed", "5",
+        ], logdir)
+        stack.callback(service.stop)
+
+        # the operator CLI answers the first prompt from CLI_FROM_ITERATION on
+        prompt: ExperimentState | None = None
+        while prompt is None and service.proc.poll() is None:
+            try:
+                prompt = cli_prompts.get(timeout=1.0)
+            except queue.Empty:
+                continue
+        if prompt is not None:
+            prefer = [sys.executable, "-m", "services.cli", "prefer", "--experiment", eid,
+                      "--iteration", str(prompt.iteration), "--connect", endpoint]
+            best = max(prompt.judge, key=lambda s: float(utility(
+                next(x.action for x in prompt.slots if x.slot == s))[0]))
+            # a wrong answer first: a non-zero exit naming the field, nothing told
+            bad = subprocess.run([*prefer, "--winner", best, "--loser", "Q"], cwd=REPO_ROOT,
+                                 capture_output=True, text=True, timeout=60)
+            assert bad.returncode == 2 and "pairs[0].loser" in bad.stderr, bad.stderr
+            out = subprocess.run(
+                [*prefer, "--winner", best, "--reason", "from the CLI", "--operator", "cli"],
+                cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
+            )
+            assert out.returncode == 0, out.stdout + out.stderr
+            assert '"accepted": true' in out.stdout
+            cli_done.append(prompt.iteration)
+
+        assert service.proc.wait(timeout=200) == 0, service.log()[-3000:]
+        elapsed = time.monotonic() - t0
+        assert not operator.failures
+
+    rec = store.load(eid)
+    assert rec is not None, service.log()[-3000:]
+    assert rec.status == "finished" and rec.iterations_done == ITERATIONS
+    assert f"{ITERATIONS} iterations told" in service.log()
+    walked = 0
+    for it in rec.iterations:
+        assert it.phase == "told" and it.a_star is not None and it.told is not None
+        for t in it.trials:
+            assert t.solve_status in ("solved", "failed")
+            if t.solve_status == "solved":
+                assert t.gait_id and t.gait_id.startswith(keys.CACHE_PREFIX)
+                assert t.summary is not None and t.summary.trial_id == t.trial_id
+                assert t.summary.robot_id == robot_id
+                walked += t.summary.walked
+        if not it.told.automatic:
+            assert it.preference is not None
+            assert it.preference.operator in ("simulated", "cli")
+    assert walked >= 2, "no gait walked: the loop never reached the operator"
+    answered = [it for it in rec.iterations if it.preference is not None]
+    assert cli_done, "no prompt from iteration 1 on: the operator CLI was not exercised"
+    assert any(it.preference.operator == "cli" for it in answered)  # type: ignore[union-attr]
+    assert len(rec.applied_message_ids) == len(answered)
+
+    # replay: an independent learner told the stored feedback proposes the stored batches
+    learner = make_learner(rec.config, space)
+    for it in rec.iterations:
+        batch = [a.tolist() for a in learner.ask()]
+        assert batch == it.actions
+        assert it.told is not None
+        learner.tell(it.told.prefs, failed=it.told.failed, ties=it.told.ties)
+        assert it.a_star is not None and np.array_equal(learner.best(), it.a_star)
+    assert learner.state_dict() == rec.learner_state
+    kinds = [e["kind"] for e in store.log(eid)]
+    assert kinds.count("accepted") == len(answered)
+    assert kinds.count("rejected") == len(cli_done)
+    print(f"e2e: {ITERATIONS} iterations in {elapsed:.1f} s, a* utility "
+          f"{[round(utility.normalized(a), 3) for a in rec.a_star_history]}")
