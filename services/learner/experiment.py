@@ -224,6 +224,12 @@ class ExperimentService:
                 log.info("experiment %s created", self.experiment_id)
             else:
                 learner = LineCoSparNLP.from_state(rec.learner_state)
+                if rec.config != self._new_config:
+                    log.warning(
+                        "experiment %s keeps its stored configuration %s (given: %s)",
+                        self.experiment_id, rec.config.model_dump(),
+                        self._new_config.model_dump(),
+                    )
                 log.info(
                     "experiment %s resumed at revision %d (%d iterations told)",
                     self.experiment_id, rec.revision, rec.iterations_done,

@@ -327,3 +327,28 @@ def test_preference_schema_example_and_validation() -> None:
     with pytest.raises(ValueError, match="both set"):
         Preference(experiment_id="e1", iteration=0, no_preference=True,
                    pairs=[PreferencePair(winner="B", loser="A")])
+
+
+def test_store_outage_rejects_the_preference_and_loses_nothing(
+    redis_factory: Callable[..., Any], solver: CelerySolveClient, robot: RobotClient
+) -> None:
+    server = redis_factory(persistent=True)
+    store = ExperimentStore(redis.Redis.from_url(server.url, socket_timeout=1.0,
+                                                 socket_connect_timeout=0.5),
+                            connect_timeout_s=0.5)
+    rec, _ = seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc = ExperimentService(experiment_id="e1", store=store, solver=solver, robot=robot)
+    svc.open()
+    learner_before = svc.learner.to_json()
+    server.stop()
+    ack, err = svc.handle_preference(payload(message_id="m-outage"))
+    assert not ack.accepted and err is not None and err.field == "store"
+    assert "same message_id" in err.fix
+    assert svc.learner.to_json() == learner_before  # the tell was not adopted
+    assert svc.state().phase == "awaiting_preference"
+    server.start()
+    assert store.load("e1") == rec
+    ack, err = svc.handle_preference(payload(message_id="m-outage"))
+    assert ack.accepted and not ack.duplicate, err
+    stored = store.load("e1")
+    assert stored is not None and stored.applied_message_ids == ["m-outage"]
