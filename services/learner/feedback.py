@@ -18,7 +18,7 @@ Every check runs before anything is recorded, so invalid feedback loses no data.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from itertools import combinations
 from numbers import Integral
@@ -74,10 +74,13 @@ def _pairs(value: Any, field: str, n: int) -> list[Pair]:
     out: list[Pair] = []
     for k, pair in enumerate(value):
         f = f"{field}[{k}]"
-        if isinstance(pair, str | bytes) or not isinstance(pair, Sequence) or len(pair) != 2:
+        items = None if isinstance(pair, str | bytes) or not isinstance(pair, Iterable) else (
+            list(pair)
+        )
+        if items is None or len(items) != 2:
             raise InputError(f, f"is {pair!r}", "pass a pair (winner index, loser index)")
-        a = _index(pair[0], f"{f}[0]", n)
-        b = _index(pair[1], f"{f}[1]", n)
+        a = _index(items[0], f"{f}[0]", n)
+        b = _index(items[1], f"{f}[1]", n)
         if a == b:
             raise InputError(f, f"compares gait {a} with itself", "pair two different gaits")
         out.append((a, b))

@@ -60,6 +60,11 @@ def test_bad_input_names_the_field(prefs: object, kwargs: dict[str, object], fie
         parse_feedback(2, prefs, policy=POLICY, **kwargs)
 
 
-def test_numpy_integers_are_accepted() -> None:
+def test_numpy_integers_and_arrays_are_accepted() -> None:
     fb = parse_feedback(2, [(np.int64(0), np.int32(1))], policy=POLICY)
     assert fb.preferences == ((0, 1),)
+    fb = parse_feedback(3, np.array([[2, 0], [2, 1]]), failed=np.array([1]), policy=POLICY)
+    assert fb.preferences == ((2, 0), (2, 1))
+    assert fb.failure_pairs == ((0, 1),)
+    with pytest.raises(InputError, match=r"prefs\[0\]\[0\]"):
+        parse_feedback(2, np.array([[0.5, 1.0]]), policy=POLICY)
