@@ -196,3 +196,39 @@ def test_a_gait_for_another_model_is_refused(released_a_star: dict[str, Any]) ->
     cmd: GaitCommand = command_from_released(released_a_star, trial_id="m", model_id="other-1")
     with pytest.raises(InputError, match="model_id"):
         AmberSim().load(cmd)
+
+
+def _released_cases() -> list[Any]:
+    import json
+    from pathlib import Path
+
+    from services.robot_bridge.gaits import reference_dir
+
+    ref = reference_dir(Path(__file__).resolve().parents[3]) / "icra2021"
+    cases = []
+    for name in ("amber_p", "amber_s"):
+        path = ref / f"{name}.json"
+        if not path.exists():
+            return [pytest.param(None, None, marks=pytest.mark.skip(reason=f"no {path}"))]
+        for e in json.loads(path.read_text())["visited_actions"]:
+            if e["ipopt"]["success"] != 1:
+                continue
+            default = (name, e["index"]) in {("amber_p", 19), ("amber_s", 26), ("amber_p", 3)}
+            marks = [] if default else [pytest.mark.slow]
+            cases.append(pytest.param(name, e, id=f"{name}-{e['index']}", marks=marks))
+    return cases
+
+
+@pytest.mark.parametrize(("name", "entry"), _released_cases())
+def test_released_gaits_walk_20_steps_at_1khz(name: str, entry: dict[str, Any]) -> None:
+    """53 of the 54 converged released gaits walk; AMBER-P 3 does not close on itself (its
+    relabelled end pose misses x0 by 0.02 rad, amber3m.md) and must fall."""
+    sim = AmberSim()
+    sim.load(command_from_released(entry, trial_id="r", n_steps=20))
+    _run(sim)
+    assert sim.state is not None
+    if (name, entry["index"]) == ("amber_p", 3):
+        assert sim.state.fallen and sim.state.steps < 3
+    else:
+        assert not sim.state.fallen, sim.state.fall_reason
+        assert sim.state.steps == 20
