@@ -173,18 +173,24 @@ def prefer(
     from services.learner.experiment_node import ExperimentClient
     from services.robot_bridge.settings import ZenohSettings
     from services.robot_bridge.transport import open_session
-    from shared.schemas.experiment import Preference, PreferencePair
+    from shared.schemas.experiment import Preference
 
     w = winner.strip().upper()
+    losers = [s.strip().upper() for s in loser] if loser else None
+    if w == "NONE" and losers:
+        raise InputError("--loser", "given with --winner none", "drop --loser, or name the winner")
+    if w != "NONE" and not (len(w) == 1 and w.isalpha()):
+        raise InputError("--winner", f"is {winner!r}", "pass a slot letter (A, B, ...) or none")
+    for lo in losers or []:
+        if not (len(lo) == 1 and lo.isalpha()) or lo == w:
+            raise InputError("--loser", f"is {lo!r}",
+                             "pass a slot letter other than the winner's (A, B, ...)")
     zs = ZenohSettings(mode="client", connect=connect or ["tcp/127.0.0.1:7447"])
     with open_session(zs) as session, ExperimentClient(session, experiment) as client:
+        fields: dict[str, Any]
         if w == "NONE":
-            if loser:
-                raise InputError("--loser", "given with --winner none",
-                                 "drop --loser, or name the winner")
-            fields: dict[str, Any] = {"no_preference": True}
+            fields = {"no_preference": True}
         else:
-            losers = [s.strip().upper() for s in loser] if loser else None
             if losers is None:
                 state = client.query_state(timeout_s=timeout_s)
                 if state is None:
@@ -204,7 +210,6 @@ def prefer(
             raise InputError("--winner/--loser", str(exc).splitlines()[-1],
                              "use slot letters of the prompt (e.g. --winner B) or none"
                              ) from None
-        assert all(isinstance(p, PreferencePair) for p in pref.pairs)
         ack = client.prefer(pref, timeout_s=timeout_s)
     typer.echo(ack.model_dump_json(indent=2))
     if not ack.accepted:

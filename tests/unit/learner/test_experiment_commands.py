@@ -1,0 +1,38 @@
+"""``gaitpref prefer`` / ``experiment`` argument handling through the project's CLI boundary
+(bad arguments are refused before any network traffic, with the option and the fix)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.cli import ExitStatus, main
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["--winner", "none", "--loser", "A"], "--loser"),
+        (["--winner", "AB"], "--winner"),
+        (["--winner", "7"], "--winner"),
+        (["--winner", "A", "--loser", "A"], "--loser"),
+        (["--winner", "A", "--loser", "b2"], "--loser"),
+    ],
+)
+def test_prefer_refuses_bad_arguments(
+    args: list[str], field: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["prefer", "--experiment", "e1", "--iteration", "0", *args])
+    assert code == ExitStatus.BAD_INPUT
+    err = capsys.readouterr().err
+    assert f"{field}:" in err and "Fix:" in err
+
+
+def test_experiment_schemas_lists_keys_and_schemas(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["experiment", "schemas"]) == ExitStatus.SUCCESS
+    out = json.loads(capsys.readouterr().out)
+    assert out["key_expressions"]["preference"] == "gaitpref/experiments/<experiment_id>/preference"
+    pref = out["schemas"]["Preference"]
+    assert {"experiment_id", "iteration"} <= set(pref["required"])
+    assert pref["properties"]["schema_name"]["const"] == "gaitpref.preference"
