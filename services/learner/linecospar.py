@@ -131,6 +131,47 @@ class LineCoSparNLP:
             space, n_per_iteration, random_seed, config=LearnerConfig.paper(space, **overrides)
         )
 
+    @classmethod
+    def from_history(
+        cls,
+        space: ActionSpace,
+        actions: Any,
+        comparisons: Any,
+        *,
+        n_per_iteration: int = 2,
+        random_seed: int = 0,
+        config: LearnerConfig | None = None,
+    ) -> LineCoSparNLP:
+        """A learner that has already executed ``actions`` and seen ``comparisons``.
+
+        E.g. the paper's experiments (``visited_actions`` and ``history``), to replay their
+        posterior or to continue from them. Hyperparameters are fitted once if configured.
+
+        Args:
+            space: the action space.
+            actions: ``(n, dim)`` executed actions [raw units, project order].
+            comparisons: ``(winner, loser)`` index pairs into ``actions``.
+            n_per_iteration: gaits per future batch.
+            random_seed: seed of the learner's random generator.
+            config: the configuration (default: ours).
+
+        Raises:
+            InputError: an action outside the space, or a bad pair (the field is named).
+        """
+        learner = cls(space, n_per_iteration, random_seed, config=config)
+        A = [space.check(a, field=f"actions[{i}]") for i, a in enumerate(actions)]
+        if not A:
+            raise InputError("actions", "is empty", "pass at least two executed actions")
+        pairs = parse_feedback(
+            len(A), comparisons, ties=[], policy=FeedbackPolicy(failed_lose_to_walking=False)
+        ).preferences
+        learner._actions = [np.asarray(a, dtype=float) for a in A]
+        learner._failures = [0] * len(A)
+        learner._comparisons = [(w, l, 1.0, "preference") for w, l in pairs]
+        learner._iteration = len(pairs)
+        learner._refit()
+        return learner
+
     # ---- properties ------------------------------------------------------------------------
     @property
     def iteration(self) -> int:
@@ -337,6 +378,10 @@ class LineCoSparNLP:
             self._ties.append((local_to_global[t0], local_to_global[t1]))
         self._pending = None
         self._iteration += 1
+        self._refit()
+
+    def _refit(self) -> None:
+        """Hyperparameters (if configured), posterior, and the new ``a*``."""
         self._post = None
         if self.config.fit_hyperparameters and len(self._comps()) > 0:
             fit = fit_hyperparameters(

@@ -232,3 +232,13 @@ def test_uncertainty_aware_best_rules(rule: str) -> None:
     restored.tell(answer(restored.ask()))
     learner.tell(answer(learner.ask()))
     np.testing.assert_array_equal(learner.best(), restored.best())
+
+
+def test_from_history_validates_its_input() -> None:
+    acts = [[0.4, 0.5, 0.09, -0.6, 0.35], [0.5, 0.5, 0.09, -0.6, 0.35]]
+    with pytest.raises(InputError, match=r"actions\[1\]\.velocity_mps"):
+        LineCoSparNLP.from_history(SPACE, [acts[0], [0.9, 0.5, 0.09, -0.6, 0.35]], [(0, 1)])
+    with pytest.raises(InputError, match=r"prefs\[0\]\[1\]"):
+        LineCoSparNLP.from_history(SPACE, acts, [(0, 2)])
+    learner = LineCoSparNLP.from_history(SPACE, acts, [(1, 0)])
+    np.testing.assert_array_equal(learner.best(), acts[1])

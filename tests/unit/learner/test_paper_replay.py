@@ -16,6 +16,7 @@ import pytest
 from services.learner.config import LearnerConfig
 from services.learner.kernels import SquaredExponentialARD
 from services.learner.likelihoods import make_link
+from services.learner.linecospar import LineCoSparNLP
 from services.learner.preference_gp import Comparisons, laplace_fit
 from shared.action_space import ActionSpace
 
@@ -53,6 +54,31 @@ def test_replay_reproduces_posterior_and_best(name: str, load_experiment: Loader
     ref = np.array(exp["posterior_F"]["mean"])
     assert np.max(np.abs(mean - ref)) <= 1e-6
     assert int(np.argmax(mean)) == EXPECTED_BEST[name] == exp["best_action"]["index"]
+
+
+@pytest.mark.parametrize("name", ["amber_p", "amber_s"])
+def test_replay_through_the_learner(name: str, load_experiment: Loader) -> None:
+    """The same replay through ``LineCoSparNLP.from_history`` with the paper configuration."""
+    exp = load_experiment(name)
+    space = ActionSpace.paper_default()
+    actions = [v["action"] for v in exp["visited_actions"]]
+    pairs = [(h["preferred"], h["loser"]) for h in exp["history"] if not h["tie"]]
+    learner = LineCoSparNLP.from_history(space, actions, pairs, config=LearnerConfig.paper())
+    post = learner.posterior()
+    assert np.max(np.abs(post.mean - np.array(exp["posterior_F"]["mean"]))) <= 1e-6
+    assert post.best_index == EXPECTED_BEST[name]
+    np.testing.assert_array_equal(learner.best(), np.array(exp["best_action"]["action"]))
+    # the stored covariance: eigen-decomposition of (K^-1 + W)^-1 at the mode
+    evals = np.sort(np.array(exp["posterior_F"]["cov_evals"]))
+    np.testing.assert_allclose(np.sort(np.linalg.eigvalsh(post.cov)), evals, rtol=1e-6)
+    # ... and the learner continues from there: an off-grid batch on a line through a*
+    batch = learner.ask()
+    assert len(batch) == 2 and all(space.contains(a) for a in batch)
+    # our default continues from the same data, with fitted hyperparameters
+    ours = LineCoSparNLP.from_history(space, actions, pairs)
+    assert ours.kernel.lengthscales != learner.kernel.lengthscales
+    assert all(space.is_on_grid(a) or any(np.array_equal(a, b) for b in ours.posterior().actions)
+               for a in ours.ask())
 
 
 @pytest.mark.parametrize("name", ["amber_p", "amber_s"])
