@@ -9,7 +9,8 @@ robot, the learner and an independent probe are clients, each with its own sessi
    (frames / wall time from the first to the last batch).
 2. Gait-command delivery latency: ``--commands`` (default 250) gait commands, learner -> bridge
    -> robot key ``robot/gait``, timed at a probe subscribed beside the robot from the sender's
-   ``sent_at_unix_s`` (same host clock). Reports median, p99 and max.
+   ``sent_at_unix_s`` (same host clock). Reports median, p99 and max; then the same for as many
+   emergency stops (``control`` -> ``robot/control``).
 3. Simulator speed: a 10 s trial of the a* gait on the numerical core alone and through the
    robot node at full speed (telemetry encoded and published); reports the real-time factor.
 
@@ -46,7 +47,13 @@ from services.robot_bridge.sim_core import AmberSim  # noqa: E402
 from services.robot_bridge.summary import TelemetryLog  # noqa: E402
 from services.robot_bridge.transport import open_session  # noqa: E402
 from shared import keys  # noqa: E402
-from shared.schemas.bridge import EVENT_END, GaitCommand, TrialSummary, decode_telemetry  # noqa: E402
+from shared.schemas.bridge import (  # noqa: E402
+    EVENT_END,
+    GaitCommand,
+    TrialControl,
+    TrialSummary,
+    decode_telemetry,
+)
 
 
 def free_port() -> int:
@@ -255,6 +262,37 @@ def main(argv: list[str] | None = None) -> int:
                   f"p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
                   f"(router hop alone: median {lat['router_only_median_ms']:.2f} ms, "
                   f"p99 {lat['router_only_p99_ms']:.2f} ms)")
+
+            # ---- 2b. emergency-stop relay latency (same path, real-time priority) -----------
+            estops: list[float] = []
+
+            def on_control(sample: Any) -> None:
+                now = time.time()
+                ctl = TrialControl.model_validate_json(sample.payload.to_bytes())
+                if ctl.sent_at_unix_s is not None:
+                    with lock:
+                        estops.append(now - ctl.sent_at_unix_s)
+
+            probe_ctl = s_probe.declare_subscriber(
+                keys.robot_key("bench", keys.ROBOT_CONTROL_LEAF), on_control
+            )
+            time.sleep(0.3)
+            for _ in range(args.commands):
+                client.control("estop", reason="benchmark")
+                time.sleep(args.command_period_s)
+            deadline = time.monotonic() + 5
+            while len(estops) < args.commands and time.monotonic() < deadline:
+                time.sleep(0.01)
+            probe_ctl.undeclare()
+            ems = sorted(x * 1e3 for x in estops)
+            figures["estop_latency"] = {
+                "sent": args.commands, "delivered": len(ems),
+                "median_ms": statistics.median(ems), "p99_ms": percentile(ems, 99),
+                "max_ms": ems[-1],
+            }
+            print(f"estop learner->bridge->robot: {len(ems)}/{args.commands} delivered; "
+                  f"median {statistics.median(ems):.2f} ms, p99 {percentile(ems, 99):.2f} ms, "
+                  f"max {ems[-1]:.2f} ms")
     finally:
         stop(procs)
 

@@ -8,6 +8,7 @@ hung controller or a cut cable would; every process is stopped by pid and every 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import socket
@@ -313,8 +314,9 @@ def test_gait_for_another_model_is_refused_with_a_reason(a_star: dict[str, Any])
 
 
 def test_malformed_messages_on_every_key_are_rejected_and_the_bridge_survives(
-    a_star: dict[str, Any],
+    a_star: dict[str, Any], caplog: pytest.LogCaptureFixture,
 ) -> None:
+    caplog.set_level(logging.WARNING)
     with rig("it-junk") as r:
         junk: dict[str, list[bytes]] = {
             keys.GAIT_LEAF: [b"not json", b'{"schema_name": "gaitpref.gait_command"}'],
@@ -332,9 +334,12 @@ def test_malformed_messages_on_every_key_are_rejected_and_the_bridge_survives(
         by_key: dict[str, int] = {}
         for e in r.client.errors:
             assert e.reason, e
-            by_key[e.key_expr.split("it-junk/", 1)[1]] = by_key.get(
-                e.key_expr.split("it-junk/", 1)[1], 0) + 1
+            leaf = e.key_expr.split("it-junk/", 1)[1]
+            by_key[leaf] = by_key.get(leaf, 0) + 1
         assert by_key == {leaf: len(p) for leaf, p in junk.items()}
+        logged = [m for m in (rec.getMessage() for rec in caplog.records) if "rejected" in m]
+        assert len(logged) == expected
+        assert all(leaf in " ".join(logged) for leaf in junk)
         sources = {e.key_expr.split("it-junk/", 1)[1]: e.source for e in r.client.errors}
         assert sources[keys.ROBOT_GAIT_LEAF] == "robot" and sources[keys.GAIT_LEAF] == "bridge"
         # still serving: a real trial runs to completion afterwards
