@@ -222,3 +222,21 @@ def test_batch_timeout_and_cancel_without_workers(redis_factory: Callable[..., A
     revoked = handle.cancel()
     assert sorted(revoked) == sorted(t for t in handle.task_ids if t)
     assert list(handle.as_completed(timeout_s=1.0)) == []
+
+
+def test_a_solve_past_the_hard_limit_ends_as_a_failed_result(
+    redis_factory: Callable[..., Any], worker_factory: Callable[..., Any]
+) -> None:
+    url = redis_factory().url
+    # IPOPT's own max_wall_time comes from the hard limit: 50 ms stops any cold solve.
+    worker_factory(url, solver_options=OPTIONS, env={"GAITPREF_SOLVE_TIME_LIMIT_S": "0.05"})
+    app = make_app(settings_for(url))
+    t0 = time.monotonic()
+    out = submit_batch([A_STAR], app=app).results(timeout_s=60)[0]
+    assert time.monotonic() - t0 < 30
+    assert out.error is None and out.result is not None
+    assert not out.result.success
+    assert "time" in out.result.status.lower(), out.result.status
+    cache = cache_for(url)
+    key = cache.key(MODEL_ID, OPTIONS.options_hash(), A_STAR)
+    assert cache.get(key) is None and cache.solve_count(key) == 1  # failures are not cached
