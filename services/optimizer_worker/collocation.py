@@ -106,6 +106,8 @@ class NlpStructure:
     scheme: str
     epsilon: float
     min_normal_force_n: float
+    #: Smoothing ``s`` of the MCOT's absolute value [W] (see the module docstring).
+    smooth_abs_w: float = SMOOTH_ABS_W
 
     @property
     def n_points(self) -> int:
@@ -325,7 +327,8 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     power_exact = []
     for k in range(K):
         pw = pts[k]["u"] * pts[k]["v"][3:7]
-        power_smooth.append(ca.sum1(ca.sqrt(pw**2 + SMOOTH_ABS_W**2) - SMOOTH_ABS_W))
+        s = structure.smooth_abs_w
+        power_smooth.append(ca.sum1(ca.sqrt(pw**2 + s**2) - s))
         power_exact.append(ca.sum1(ca.fabs(pw)))
     distance = pts[-1]["q"][0] - pts[0]["q"][0]
     mg = params.total_mass_kg * params.gravity_mps2

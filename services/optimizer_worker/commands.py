@@ -65,15 +65,26 @@ def register(app: typer.Typer) -> None:
         nodes: Annotated[
             int | None, typer.Option("--nodes", help="collocation mesh points (default: options)")
         ] = None,
+        max_iter: Annotated[
+            int | None, typer.Option("--max-iter", help="IPOPT iteration limit (default: options)")
+        ] = None,
     ) -> None:
         """Solve one HZD gait for the five essential constraints and print it."""
         from services.optimizer_worker.solver import solve_gait
 
+        overrides: dict[str, int] = {}
+        if nodes is not None:
+            overrides["n_nodes"] = nodes
+        if max_iter is not None:
+            overrides["max_iter"] = max_iter
         try:
-            options = SolverOptions() if nodes is None else SolverOptions(n_nodes=nodes)
+            options = SolverOptions(**overrides)
         except ValidationError as exc:
-            raise InputError("--nodes", f"{nodes} is invalid ({exc.errors()[0]['msg']})",
-                             "pass an integer in [5, 200]") from exc
+            err = exc.errors()[0]
+            name = "--nodes" if err["loc"][0] == "n_nodes" else "--max-iter"
+            raise InputError(
+                name, f"is invalid ({err['msg']})", "pass --nodes in [5, 200], --max-iter >= 1"
+            ) from exc
         request = GaitRequest(
             action=[velocity, clearance_tau, clearance, impact_velocity, step_length],
             options=options,

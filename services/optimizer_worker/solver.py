@@ -15,7 +15,11 @@ Starts:
 
 IPOPT settings measured on this problem (see ``benchmarks/solve_bench.py``): the objective is
 scaled by 10 (the MCOT is ~0.06 while the constraints are O(1..100); unscaled, the monotone
-barrier update drives mu to 1e-6 within ~20 iterations and the iterates crawl); MUMPS.
+barrier update drives mu to 1e-6 within ~20 iterations and the iterates crawl); MUMPS with
+the AMD ordering (``mumps_pivot_order=0``: 9 ms of CPU per iteration at 10 nodes against 13-14 ms
+with the default AMF). Warm starts use the previous duals with ``mu_init=1e-2`` and bound pushes
+of 1e-3: over 13 neighbour pairs 3-6 grid steps apart, median 63 iterations and no failure,
+against 73 with ``mu_init=1e-4`` (one failure) and 81 for a primal-only start.
 
 The same action with the same warm start gives the same result (IPOPT and MUMPS are
 deterministic on one thread).
@@ -103,6 +107,8 @@ class GaitSolver:
         seeds: cold-start seed gaits; the nearest one (action space scaled by the
             discretization) is used. Default: the paper's a* gait.
         action_space: bounds the actions are validated against (paper Table I by default).
+        smooth_abs_w: smoothing of the MCOT's absolute value [W] (a smaller value is closer to
+            the exact MCOT but much slower to solve; benchmarks use it for reference solves).
     """
 
     def __init__(
@@ -112,6 +118,7 @@ class GaitSolver:
         *,
         seeds: Sequence[col.SeedGait] | None = None,
         action_space: ActionSpace | None = None,
+        smooth_abs_w: float = col.SMOOTH_ABS_W,
     ) -> None:
         t0 = time.perf_counter()
         self.params = params if params is not None else AmberParams()
@@ -126,6 +133,7 @@ class GaitSolver:
             scheme=o.scheme,
             epsilon=o.epsilon,
             min_normal_force_n=o.min_normal_force_n,
+            smooth_abs_w=smooth_abs_w,
         )
         self.nlp = col.build_nlp(self.params, self.structure)
         nlp = self.nlp
@@ -146,14 +154,15 @@ class GaitSolver:
             "ipopt.max_wall_time": o.max_wall_time_s,
             "ipopt.obj_scaling_factor": OBJECTIVE_SCALING,
             "ipopt.linear_solver": "mumps",
+            "ipopt.mumps_pivot_order": 0,
         }
         warm: dict[str, Any] = {
             **base,
             "ipopt.warm_start_init_point": "yes",
-            "ipopt.warm_start_bound_push": 1e-6,
-            "ipopt.warm_start_slack_bound_push": 1e-6,
-            "ipopt.warm_start_mult_bound_push": 1e-6,
-            "ipopt.mu_init": 1e-4,
+            "ipopt.warm_start_bound_push": 1e-3,
+            "ipopt.warm_start_slack_bound_push": 1e-3,
+            "ipopt.warm_start_mult_bound_push": 1e-3,
+            "ipopt.mu_init": 1e-2,
         }
         self._cold = ca.nlpsol("gait_cold", "ipopt", problem, base)
         self._warm = ca.nlpsol("gait_warm", "ipopt", problem, warm)

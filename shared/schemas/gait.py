@@ -40,7 +40,7 @@ class SolverOptions(BaseModel):
     #: where the clearance is enforced (exact), the clearance is a lower bound (delta unused).
     delta: Vector5 = Field(default_factory=lambda: [0.005, 0.0, 0.0, 0.005, 0.005])
     epsilon: Annotated[float, Field(gt=0)] = 15.0
-    step_time_bounds_s: tuple[float, float] = (0.3, 1.2)
+    step_time_bounds_s: tuple[float, float] = (0.3, 1.4)
     min_normal_force_n: Annotated[float, Field(ge=0)] = 10.0
     print_level: Annotated[int, Field(ge=0, le=12)] = 0
 

@@ -31,18 +31,23 @@ def test_solve_summary(capsys: pytest.CaptureFixture[str]) -> None:
     assert "success" in out and "MCOT" in out and "step length" in out
 
 
+def test_bad_nodes_is_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["solve", "--nodes", "2"]) == 2
+    assert "--nodes" in capsys.readouterr().err
+
+
 def test_solve_out_of_bounds_is_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
     assert main([*ARGS[:-1], "0.9"]) == 2
     assert "step_length_m" in capsys.readouterr().err
 
 
 def test_solve_failure_exits_3() -> None:
-    # an action that cannot be met within the step-time bounds: L / v >= 0.395 / 0.305 > 1.2 s.
-    # Through the command's own Typer app: services.cli.main (lead's) currently drops the exit
-    # code that click returns in standalone_mode=False.
+    # An iteration limit far too small to converge. Run through the command's own Typer app:
+    # services.cli.main (the lead's) currently drops the exit code click returns in
+    # standalone_mode=False.
     app = typer.Typer()
     register(app)
     app.command("noop")(lambda: None)  # a second command keeps "solve" a subcommand
-    result = CliRunner().invoke(app, ["solve", "--velocity", "0.3", "--step-length", "0.4"])
+    result = CliRunner().invoke(app, ["solve", "--max-iter", "3"])
     assert result.exit_code == EXIT_SOLVE_FAILED == 3
     assert "solve failed" in result.stderr
