@@ -106,6 +106,22 @@ def test_batch_of_four_in_submission_order_then_served_from_cache(
     assert solve_counts(cache, actions) == [1, 1, 1, 1]
 
 
+def test_concurrent_requests_for_one_action_are_solved_once(
+    redis_server: str, pool: list[Any]
+) -> None:
+    action = neighbour(dv=-0.05, dl=-0.05)
+    cache = cache_for(redis_server)
+    assert solve_counts(cache, [action]) == [0]
+    app = make_app(settings_for(redis_server))
+    # Two workers take the two copies at once: one solves, the other waits on the lock.
+    results = submit_batch([action, action], app=app).results(timeout_s=90)
+    assert all(o.result is not None and o.error is None for o in results)
+    assert solve_counts(cache, [action]) == [1]
+    assert sorted(o.cache_hit for o in results) == [False, True]
+    a, b = (o.result for o in results)
+    assert a is not None and b is not None and a.alpha == b.alpha
+
+
 def test_malformed_payload_is_rejected_once_naming_the_field(
     redis_server: str, pool: list[Any]
 ) -> None:
