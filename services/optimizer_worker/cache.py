@@ -290,9 +290,10 @@ class GaitCache:
             if cached is not None:
                 self.record_hit(key)
                 return SolveOutcome(cached, True, None)
-            if self.acquire(key, token, ttl_s=lock_ttl_s) or self.lock_holder(key) == token:
-                if self.lock_holder(key) == token:
-                    self.client.pexpire(key.lock, max(1, int(lock_ttl_s * 1000)))
+            acquired = self.acquire(key, token, ttl_s=lock_ttl_s)
+            if not acquired and self.lock_holder(key) == token:  # a redelivery of our task
+                acquired = bool(self.client.pexpire(key.lock, max(1, int(lock_ttl_s * 1000))))
+            if acquired:
                 return self._solve_locked(key, solve, token=token, warm_start_id=warm_start_id)
             # Someone else is solving it: wait for their result or for the lock to go.
             while self.lock_holder(key) is not None and clock() < deadline_s:
