@@ -225,13 +225,21 @@ def demo(
     real_time_factor: Annotated[
         float, typer.Option("--real-time-factor", min=0.0, help="0 = as fast as possible")
     ] = 0.0,
+    operator_delay_s: Annotated[
+        float, typer.Option("--operator-delay-s", min=0.0, help="time the operator judges [s]")
+    ] = 0.0,
+    presolve_next: Annotated[
+        bool, typer.Option("--presolve-next/--no-presolve-next",
+                           help="pre-solve the next batch of every answer while judging")
+    ] = False,
 ) -> None:
     """Run the whole loop embedded: redis-server, a worker, bridge, robot, operator."""
     from services.learner.experiment_demo import run_demo
 
     logging.basicConfig(level=logging.WARNING)
     run_demo(iterations=iterations, random_seed=seed, trial_steps=trial_steps,
-             real_time_factor=real_time_factor, echo=typer.echo)
+             real_time_factor=real_time_factor, operator_delay_s=operator_delay_s,
+             presolve_next=presolve_next, echo=typer.echo)
 
 
 def register(app: typer.Typer) -> None:

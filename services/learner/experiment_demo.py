@@ -19,6 +19,7 @@ Wiring (every process started here is stopped here, by pid):
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import os
 import queue
@@ -259,11 +260,14 @@ class SimulatedOperator:
         noise: probit noise [utility].
         random_seed: seed of the answers' noise.
         answer: optional override ``answer(state) -> Preference | None`` (None = skip).
+        delay_s: time taken to judge, as a person would [s].
     """
 
     def __init__(self, client: Any, utility: HiddenUtility, *, noise: float = 0.02,
                  tie_threshold: float = 1e-4, random_seed: int = 0,
-                 answer: Callable[[ExperimentState], Preference | None] | None = None) -> None:
+                 answer: Callable[[ExperimentState], Preference | None] | None = None,
+                 delay_s: float = 0.0) -> None:
+        self.delay_s = delay_s
         self.client = client
         self.utility = utility
         self.noise = noise
@@ -319,6 +323,8 @@ class SimulatedOperator:
                 return
             if state.phase != "awaiting_preference" or state.iteration in self.answered:
                 continue
+            if self.delay_s > 0:
+                time.sleep(self.delay_s)
             pref = self.answer_fn(state) if self.answer_fn is not None else self.judge(state)
             if pref is None:
                 continue
@@ -364,12 +370,24 @@ def _describe_iteration(record: ExperimentRecord, utility: HiddenUtility) -> str
     return "\n".join(parts)
 
 
+def _waits_after_answer(record: ExperimentRecord) -> list[float]:
+    """Seconds from each operator answer to the next prompt (solve and trials in between)."""
+    its = record.iterations
+    out = []
+    for a, b in itertools.pairwise(its):
+        if a.preference is not None and a.told_at_unix_s and b.awaiting_since_unix_s:
+            out.append(b.awaiting_since_unix_s - a.told_at_unix_s)
+    return out
+
+
 def run_demo(
     *,
     iterations: int = 3,
     random_seed: int = 0,
     trial_steps: int = 10,
     real_time_factor: float = 0.0,
+    operator_delay_s: float = 0.0,
+    presolve_next: bool = False,
     echo: Callable[[str], None] = print,
     workdir: Path | None = None,
 ) -> DemoResult:
@@ -405,12 +423,12 @@ def run_demo(
             open_session(ZenohSettings(mode="client", connect=[robot.endpoint]))
         )
         client = stack.enter_context(ExperimentClient(osess, experiment_id))
-        operator = stack.enter_context(SimulatedOperator(client, utility,
-                                                         random_seed=random_seed))
+        operator = stack.enter_context(SimulatedOperator(
+            client, utility, random_seed=random_seed, delay_s=operator_delay_s))
         settings = ExperimentSettings(
             experiment_id=experiment_id, redis_url=rds.url, broker_url=rds.url,
             connect=[robot.endpoint], robot_id=robot.robot_id, random_seed=random_seed,
-            trial_steps=trial_steps, max_iterations=iterations,
+            trial_steps=trial_steps, max_iterations=iterations, presolve_next=presolve_next,
         )
         echo(f"hidden utility optimum {np.round(utility.optimum, 3).tolist()}; "
              f"experiment {experiment_id}, {iterations} iterations")
@@ -425,6 +443,11 @@ def run_demo(
         if operator.failures:
             echo(f"operator errors: {operator.failures}")
         stored = ExperimentStore.from_url(rds.url).load(experiment_id)
+        waits = _waits_after_answer(stored or record)
+        if waits:
+            echo(f"answer -> next prompt: median {float(np.median(waits)):.1f} s, max "
+                 f"{max(waits):.1f} s over {len(waits)} answers"
+                 f"{' (next batch pre-solved while judging)' if presolve_next else ''}")
         echo(f"done in {time.monotonic() - t0:.1f} s: {record.iterations_done} iterations, "
              f"a* history {[round(utility.normalized(a), 3) for a in record.a_star_history]}")
         return DemoResult(record=stored or record, utility=utility)
