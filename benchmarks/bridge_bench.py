@@ -133,12 +133,13 @@ def bench_sim_speed(cmd: GaitCommand, trial_s: float) -> dict[str, float]:
         pass
     sim = AmberSim()
     sim.load(cmd.model_copy(update={"n_steps": None, "duration_s": trial_s}))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     while not sim.step().events & EVENT_END:
         pass
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     assert sim.state is not None
     return {"sim_s": sim.state.t_s, "wall_s": wall, "x_real_time": sim.state.t_s / wall,
+            "cpu_s": cpu, "x_real_time_per_cpu": sim.state.t_s / cpu,
             "fell": float(sim.state.fallen)}
 
 
@@ -155,13 +156,15 @@ def main(argv: list[str] | None = None) -> int:
     ref = reference_dir(REPO_ROOT) / "icra2021" / "amber_p.json"
     a_star = command_from_released(load_released(ref, 19), trial_id="bench", n_steps=None,
                                    duration_s=args.telemetry_s)
-    figures: dict[str, Any] = {}
+    figures: dict[str, Any] = {"load_average_before": os.getloadavg()}
+    print(f"load average before: {figures['load_average_before']} on {os.cpu_count()} cores")
 
     # ---- 3. simulator speed (numerical core alone) ------------------------------------------
     core = bench_sim_speed(a_star, args.sim_trial_s)
     figures["sim_core"] = core
     print(f"sim core: {core['sim_s']:.1f} s simulated in {core['wall_s']:.2f} s wall = "
-          f"{core['x_real_time']:.1f}x real time")
+          f"{core['x_real_time']:.1f}x real time ({core['cpu_s']:.2f} s CPU = "
+          f"{core['x_real_time_per_cpu']:.1f}x per core)")
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client_cfg = ZenohSettings(mode="client", connect=[endpoint])
@@ -319,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
           f"simulated in {wall:.2f} s wall = {node['x_real_time']:.1f}x real time, "
           f"{s.frames_lost} frames lost")
 
+    figures["load_average_after"] = os.getloadavg()
+    print(f"load average after: {figures['load_average_after']}")
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=2))
     ok = (

@@ -294,7 +294,7 @@ class AmberSim:
         p = data.oMf[fid].translation[[0, 2]]
         ps = data.oMf[sid].translation[[0, 2]]
         M, h = data.M.copy(), data.nle.copy()
-        pin.forwardKinematics(model, data, q, v, self._zeros)
+        # computeAllTerms leaves the zero-acceleration motion in data.a: this is dJ v
         acc = pin.getFrameClassicalAcceleration(model, data, fid, lwa).linear
         return _Kin(M=M, h=h, p=p, J=J, drift=acc[[0, 2]], p_swing=ps, J_swing=Js)
 
