@@ -8,6 +8,7 @@ numerics are :class:`services.robot_bridge.sim_core.AmberSim`; this module is th
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -147,8 +148,9 @@ class SimRobot:
         self._pub_status = reliable_publisher(s, k[keys.ROBOT_STATUS_LEAF])
         self._pub_err = reliable_publisher(s, k[keys.ERRORS_LEAF])
         self._entities += [self._pub_tel, self._pub_status, self._pub_err]
-        self._entities.append(s.declare_subscriber(k[keys.ROBOT_GAIT_LEAF], self._on_gait))
-        self._entities.append(s.declare_subscriber(k[keys.ROBOT_CONTROL_LEAF], self._on_control))
+        for leaf, fn in ((keys.ROBOT_GAIT_LEAF, self._on_gait),
+                         (keys.ROBOT_CONTROL_LEAF, self._on_control)):
+            self._entities.append(s.declare_subscriber(k[leaf], self._guard(fn)))
         self._entities.append(s.declare_queryable(k[keys.ROBOT_INFO_LEAF], self._on_info))
         self._entities.append(s.liveliness().declare_token(k[keys.ALIVE_ROBOT_LEAF]))
         self._status("idle")
@@ -186,6 +188,20 @@ class SimRobot:
         return self._thread is not None and self._thread.is_alive()
 
     # ---- handlers (thin) -------------------------------------------------------------------
+    def _guard(self, fn: Callable[[zenoh.Sample], None]) -> Callable[[Any], None]:
+        """Wrap a handler: any failure becomes a logged, published rejection, never a crash."""
+
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                fn(sample)
+            except Exception as exc:  # the controller must outlive any payload
+                payload = b""
+                with contextlib.suppress(Exception):
+                    payload = bytes(sample.payload.to_bytes())
+                self._reject(str(sample.key_expr), describe_error(exc), payload)
+
+        return handler
+
     def _reject(self, key: str, reason: str, payload: bytes, trial_id: str | None = None) -> None:
         log.warning("rejected message on %s: %s", key, reason)
         report = error_report(
