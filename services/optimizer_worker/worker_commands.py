@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 from typing import Annotated, Any
 
 import typer
@@ -42,6 +43,7 @@ def run(*, settings: WorkerSettings, hostname: str | None = None) -> None:
     """
     for var in _THREAD_VARS:  # one BLAS/OpenMP thread per solver process, inherited by the pool
         os.environ[var] = "1"
+    settings.check_safe()
     from services.optimizer_worker.celery_app import make_app
 
     app = make_app(settings)
@@ -65,6 +67,20 @@ def worker(
     ] = None,
 ) -> None:
     """Start an optimizer worker: solves gaits from the queue until stopped (Ctrl-C)."""
+    if any(os.environ.get(var) != "1" for var in _THREAD_VARS):
+        # BLAS libraries read their thread count when first loaded, and the CLI may have loaded
+        # them already: start afresh with one thread each, inherited by every pool process.
+        os.environ.update({var: "1" for var in _THREAD_VARS})
+        argv = [sys.executable, "-m", "services.optimizer_worker.worker_commands", "worker"]
+        for flag, value in (
+            ("--concurrency", concurrency),
+            ("--broker", broker),
+            ("--result-backend", result_backend),
+            ("--hostname", hostname),
+        ):
+            if value is not None:
+                argv += [flag, str(value)]
+        os.execv(sys.executable, argv)
     overrides: dict[str, Any] = {}
     if concurrency is not None:
         overrides["concurrency"] = concurrency
