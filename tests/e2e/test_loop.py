@@ -132,10 +132,11 @@ def test_preference_loop_end_to_end(redis_server: str, logdir: Path) -> None:
         bridge = Proc("bridge", ["bridge", "--robot-id", robot_id, "--listen", endpoint],
                       logdir)
         stack.callback(bridge.stop)
+        # the robot (a client of the bridge's router) starts once the router listens
+        session = stack.enter_context(open_client_session(endpoint))
         robot = Proc("robot", ["sim-robot", "--robot-id", robot_id, "--connect", endpoint,
                                "--real-time-factor", "0"], logdir)
         stack.callback(robot.stop)
-        session = stack.enter_context(open_client_session(endpoint))
         wait_alive(session, robot_id)
         worker.wait_ready()
         client = stack.enter_context(ExperimentClient(session, eid))
