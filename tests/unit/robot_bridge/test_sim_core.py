@@ -181,15 +181,24 @@ def test_low_friction_is_a_slip(released_a_star: dict[str, Any]) -> None:
     assert "slip" in sim.state.fall_reason
 
 
-def test_pd_mode_with_feedforward_walks(released_a_star: dict[str, Any]) -> None:
+def test_pd_mode_needs_the_feedforward_at_the_hardware_gains(
+    released_a_star: dict[str, Any],
+) -> None:
+    """The released trajectory files store P = 400, D = 4 (hardware PD); with the model
+    feed-forward that walks, plain PD at those gains does not."""
     from shared.schemas.bridge import ControllerGains
 
-    gains = ControllerGains(mode="pd", kp_nm_per_rad=400.0, kd_nms_per_rad=40.0)
-    cmd = command_from_released(released_a_star, trial_id="pd", n_steps=6, gains=gains)
-    sim = AmberSim()
-    sim.load(cmd)
-    _run(sim)
-    assert sim.state is not None and not sim.state.fallen, sim.state.fall_reason
+    fell = {}
+    for ff in (True, False):
+        gains = ControllerGains(mode="pd", kp_nm_per_rad=400.0, kd_nms_per_rad=4.0,
+                                feedforward=ff)
+        cmd = command_from_released(released_a_star, trial_id="pd", n_steps=8, gains=gains)
+        sim = AmberSim()
+        sim.load(cmd)
+        _run(sim)
+        assert sim.state is not None
+        fell[ff] = sim.state.fallen
+    assert fell == {True: False, False: True}
 
 
 def test_a_gait_for_another_model_is_refused(released_a_star: dict[str, Any]) -> None:
