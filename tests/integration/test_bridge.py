@@ -267,6 +267,21 @@ def _start_long_trial(r: Rig, a_star: dict[str, Any], trial_id: str) -> None:
     time.sleep(0.5)
 
 
+def test_stop_ends_the_trial_gracefully_with_a_summary(a_star: dict[str, Any]) -> None:
+    with rig("it-stop", real_time_factor=1.0) as r:
+        cmd = command_from_released(a_star, trial_id="stop-1", n_steps=200)
+        r.client.send_gait(cmd)
+        r.client.wait_state("stop-1", "accepted")
+        r.client.control("start", "stop-1")
+        r.client.wait_state("stop-1", "running")
+        time.sleep(1.0)
+        r.client.control("stop", "stop-1", reason="operator is done")
+        summary = r.client.wait_summary("stop-1", timeout_s=5)
+        assert summary.outcome == "stopped" and not summary.walked and not summary.fell
+        assert summary.frames_lost == 0 and 900 < summary.frames_received < 2000
+        assert summary.steps_taken >= 1
+
+
 def test_watchdog_aborts_when_telemetry_stops(a_star: dict[str, Any], tmp_path: Path) -> None:
     with rig("it-dog", watchdog_s=0.3, in_process_robot=False) as r, \
             robot_process(r.endpoint, "it-dog", tmp_path / "robot.log") as proc:
