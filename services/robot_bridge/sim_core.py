@@ -218,6 +218,9 @@ class AmberSim:
         for j, joint in enumerate(ACTUATED):
             self._B[joint, j] = 1.0
         self._zeros = np.zeros(NV)
+        self._K = np.zeros((NV + 2, NV + 2))
+        self._R = np.zeros((NV + 2, 6))
+        self._R[:NV, 1:5] = self._B
         self._pow = np.arange(bezier.DEGREE + 1, dtype=float)
         self._S: dict[int, FloatArray] = {}
         for leg, (rows, _) in self._maps.items():
@@ -312,15 +315,14 @@ class AmberSim:
             ``a = X[:nv, 0] + X[:nv, 1:5] u (+ X[:nv, 5])``.
         """
         assert self.state is not None
-        s, wb, n = self.state, self.options.baumgarte_omega_radps, NV + 2
-        K = np.zeros((n, n))
+        s, wb = self.state, self.options.baumgarte_omega_radps
+        K, R = self._K, self._R  # preallocated; the blocks not written here stay zero
         K[:NV, :NV] = kin.M
         K[:NV, NV:] = -kin.J.T
         K[NV:, :NV] = kin.J
-        R = np.zeros((n, 6))
         R[:NV, 0] = -kin.h
         R[NV:, 0] = -kin.drift
-        R[:NV, 1:5] = self._B
+        R[:, 5] = 0.0
         R[BASE_X, 5] = push_n
         v_err = kin.J @ s.v + np.array([s.belt_mps, 0.0])
         R[NV:, 5] = -2.0 * wb * v_err - wb * wb * (kin.p - s.contact_xz)
@@ -548,7 +550,7 @@ class AmberSim:
         if not math.isfinite(float(s.q.sum() + s.v.sum())):
             self._fall("state is not finite")
             return
-        hip_z = s.q[BASE_Z] - prm.torso_length_m * np.cos(s.q[BASE_PITCH])
+        hip_z = float(s.q[BASE_Z]) - prm.torso_length_m * math.cos(float(s.q[BASE_PITCH]))
         if hip_z < o.min_hip_height_m:
             self._fall(f"hip height {hip_z:.3f} m below {o.min_hip_height_m} m")
         elif abs(s.q[BASE_PITCH]) > o.max_pitch_rad:
@@ -565,8 +567,8 @@ class AmberSim:
 
     def _knee_heights(self) -> tuple[float, float]:
         assert self.state is not None
-        q, p = self.state.q, self.params
-        hip = q[BASE_Z] - p.torso_length_m * np.cos(q[BASE_PITCH])
-        left = hip - p.thigh_length_m * np.cos(q[BASE_PITCH] + q[LEFT_HIP])
-        right = hip - p.thigh_length_m * np.cos(q[BASE_PITCH] + q[RIGHT_HIP])
-        return float(left), float(right)
+        q, p = self.state.q.tolist(), self.params
+        hip = q[BASE_Z] - p.torso_length_m * math.cos(q[BASE_PITCH])
+        left = hip - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[LEFT_HIP])
+        right = hip - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[RIGHT_HIP])
+        return left, right
