@@ -36,3 +36,29 @@ def test_experiment_schemas_lists_keys_and_schemas(capsys: pytest.CaptureFixture
     pref = out["schemas"]["Preference"]
     assert {"experiment_id", "iteration"} <= set(pref["required"])
     assert pref["properties"]["schema_name"]["const"] == "gaitpref.preference"
+
+
+def test_experiment_show_prints_the_stored_record(
+    redis_server: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import redis
+
+    from services.learner.experiment import make_learner
+    from services.learner.experiment_store import ExperimentStore
+    from shared.action_space import ActionSpace
+    from shared.schemas.experiment import ExperimentConfig, ExperimentRecord
+
+    store = ExperimentStore(redis.Redis.from_url(redis_server))
+    cfg = ExperimentConfig()
+    learner = make_learner(cfg, ActionSpace.paper_default())
+    store.delete("cli-show")
+    store.save(ExperimentRecord(experiment_id="cli-show", config=cfg, created_at_unix_s=0.0,
+                                updated_at_unix_s=0.0, learner_state=learner.state_dict()))
+    assert main(["experiment", "show", "--id", "cli-show", "--redis", redis_server]) == 0
+    assert "experiment cli-show (running, revision 1): 0 iterations told" in (
+        capsys.readouterr().out)
+    assert main(["experiment", "show", "--id", "cli-show", "--redis", redis_server,
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["learner_state"] == learner.state_dict()
+    assert main(["experiment", "show", "--id", "nope", "--redis", redis_server]) == 2
+    assert "--id:" in capsys.readouterr().err
