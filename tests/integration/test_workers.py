@@ -256,3 +256,28 @@ def test_a_solve_past_the_hard_limit_ends_as_a_failed_result(
     cache = cache_for(url)
     key = cache.key(MODEL_ID, OPTIONS.options_hash(), A_STAR)
     assert cache.get(key) is None and cache.solve_count(key) == 1  # failures are not cached
+
+
+def test_cancel_revokes_the_unstarted_gaits_of_a_stale_batch(
+    redis_factory: Callable[..., Any], worker_factory: Callable[..., Any]
+) -> None:
+    url = redis_factory().url
+    worker = worker_factory(url, solver_options=OPTIONS)
+    app = make_app(settings_for(url))
+    actions = [neighbour(dv=-0.1), neighbour(dv=-0.1, dl=0.05), neighbour(dv=-0.1, dc=0.02)]
+    handle = submit_batch(actions, app=app)
+    deadline = time.monotonic() + 60
+    while not worker.received() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    revoked = handle.cancel()
+    assert handle.task_ids[1] in revoked and handle.task_ids[2] in revoked
+    # The running solve finishes; the worker then discards the revoked ones, unsolved.
+    deadline = time.monotonic() + 60
+    states: list[str] = []
+    while time.monotonic() < deadline:
+        states = [app.AsyncResult(t).state for t in handle.task_ids[1:]]
+        if states == ["REVOKED", "REVOKED"]:
+            break
+        time.sleep(0.1)
+    assert states == ["REVOKED", "REVOKED"]
+    assert solve_counts(cache_for(url), actions)[1:] == [0, 0]
