@@ -341,7 +341,7 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     for k in range(K):
         q, v, a, u, lam = (pts[k][n] for n in ("q", "v", "a", "u", "lam"))
         _, J_R = dyn.toe_jac(q)
-        res = dyn.mass_matrix(q) @ a + dyn.bias(q, v) - B @ u - J_R.T @ lam
+        res = dyn.inverse_dynamics(q, v, a) - B @ u - J_R.T @ lam
         cons.add(f"dynamics[{k}]", res, 0.0, 0.0)
         _, djv_R = dyn.toe_djv(q, v)
         cons.add(f"stance_accel[{k}]", J_R @ a + djv_R, 0.0, 0.0)

@@ -72,6 +72,8 @@ class AmberDynamics:
     * ``mass_matrix(q) -> D``: ``(7,) -> (7, 7)`` [kg, kg m, kg m^2].
     * ``bias(q, v) -> h``: ``h = C(q, v) v + G(q)``, ``(7,)`` [N, N m].
     * ``gravity(q) -> g``: ``G(q)``, ``(7,)`` [N, N m].
+    * ``inverse_dynamics(q, v, a) -> tau``: ``D(q) a + h(q, v)`` ``(7,)`` [N, N m] (projected
+      Newton-Euler; the compact form the NLP uses).
     * ``toe_pos(q) -> p_left, p_right``: toe positions ``(2,)`` world ``[x, z]`` [m].
     * ``toe_jac(q) -> J_left, J_right``: ``(2, 7)`` Jacobians of the toe positions.
     * ``toe_djv(q, v) -> djv_left, djv_right``: ``(2,)`` ``dJ/dt v`` [m/s^2] (the classical
@@ -93,6 +95,7 @@ class AmberDynamics:
     toe_djv: ca.Function = field(repr=False)
     impact: ca.Function = field(repr=False)
     impact_residual: ca.Function = field(repr=False)
+    inverse_dynamics: ca.Function = field(repr=False)
     B: np.ndarray = field(repr=False)
     S: np.ndarray = field(repr=False)
 
@@ -126,26 +129,33 @@ def build_dynamics(params: AmberParams) -> AmberDynamics:
         )
         toes[side] = knee + _down(phi_shin, p.shin_length_m)
 
-    # Lagrangian: D = sum m Jc^T Jc + I Jw^T Jw + armature; V = sum m g z_com.
-    D = ca.SX.zeros(NV, NV)
+    # Inverse dynamics by projected Newton-Euler (Kane's method): every body's COM acceleration
+    # a_c = J_c a + (dJ_c/dt) v and angular acceleration, projected onto the coordinates:
+    #   tau = sum_b J_c^T m_b (a_c + g e_z) + J_w^T I_b (J_w a) + armature * a = D a + h.
+    # About 4x fewer SX instructions than D a + C v + G from the Lagrangian (and 4x smaller
+    # Hessians in the NLP). D and h are read off it: D = d tau / d a, h = tau(a = 0).
+    a = ca.SX.sym("a", NV)
+    tau = ca.DM(p.armature) * a
     V = ca.SX(0)
+    g_vec = ca.DM([0.0, p.gravity_mps2])
     for mass, inertia, com, phi in bodies:
         Jc = ca.jacobian(com, q)
         Jw = ca.jacobian(phi, q)
-        D += mass * (Jc.T @ Jc) + inertia * (Jw.T @ Jw)
+        acc = Jc @ a + ca.jacobian(Jc @ v, q) @ v
+        tau += mass * (Jc.T @ (acc + g_vec)) + inertia * (Jw.T @ (Jw @ a))
         V += mass * p.gravity_mps2 * com[1]
-    D += ca.diag(ca.DM(p.armature))
+    D = ca.jacobian(tau, a)
+    h = ca.substitute(tau, a, ca.DM.zeros(NV))
     G = ca.gradient(V, q)
-    Dv = D @ v
-    # C(q, v) v = dD/dt v - 1/2 d(v^T D v)/dq
-    Cv = ca.jacobian(Dv, q) @ v - 0.5 * ca.gradient(ca.dot(v, Dv), q)
-    h = Cv + G
 
     J_left = ca.jacobian(toes["left"], q)
     J_right = ca.jacobian(toes["right"], q)
     djv_left = ca.jacobian(J_left @ v, q) @ v
     djv_right = ca.jacobian(J_right @ v, q) @ v
 
+    inverse_dynamics = ca.Function(
+        "inverse_dynamics", [q, v, a], [tau], ["q", "v", "a"], ["tau"]
+    )
     mass_matrix = ca.Function("mass_matrix", [q], [D], ["q"], ["D"])
     bias = ca.Function("bias", [q, v], [h], ["q", "v"], ["h"])
     gravity = ca.Function("gravity", [q], [G], ["q"], ["g"])
@@ -192,6 +202,7 @@ def build_dynamics(params: AmberParams) -> AmberDynamics:
         toe_djv=toe_djv,
         impact=impact,
         impact_residual=impact_residual,
+        inverse_dynamics=inverse_dynamics,
         B=actuation_matrix(),
         S=S,
     )

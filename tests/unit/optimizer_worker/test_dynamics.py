@@ -51,6 +51,7 @@ def test_mass_matrix_bias_gravity(models: tuple[AmberDynamics, pin.Model, pin.Da
         tau_ours = np.asarray(dyn.mass_matrix(q)) @ a + np.asarray(dyn.bias(q, v)).ravel()
         # pin 4's rnea includes the armature term, like its crba
         worst = max(worst, _err(tau_ours, tau))
+        worst = max(worst, _err(dyn.inverse_dynamics(q, v, a), tau))
     assert worst <= TOL
 
 
