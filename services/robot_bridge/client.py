@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from services.robot_bridge.transport import reliable_publisher
 from shared import keys
@@ -89,11 +89,15 @@ class RobotClient:
         cmd = command.model_copy(update={"sent_at_unix_s": time.time()})
         self._pub_gait.put(cmd.model_dump_json())
 
-    def control(self, command: str, trial_id: str | None = None, reason: str = "") -> None:
+    def control(
+        self,
+        command: Literal["start", "stop", "estop"],
+        trial_id: str | None = None,
+        reason: str = "",
+    ) -> None:
         """Publish ``start``, ``stop`` or ``estop``."""
         msg = TrialControl(
-            trial_id=trial_id, command=command,  # type: ignore[arg-type]
-            reason=reason, sent_at_unix_s=time.time(),
+            trial_id=trial_id, command=command, reason=reason, sent_at_unix_s=time.time()
         )
         self._pub_ctl.put(msg.model_dump_json())
 

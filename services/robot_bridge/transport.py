@@ -7,7 +7,7 @@ import logging
 import signal
 import threading
 import time
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
@@ -110,13 +110,13 @@ def describe_error(exc: Exception) -> str:
 
 
 def error_report(
-    *, robot_id: str, source: str, key_expr: str, reason: str, payload: bytes = b"",
-    trial_id: str | None = None,
+    *, robot_id: str, source: Literal["bridge", "robot"], key_expr: str, reason: str,
+    payload: bytes = b"", trial_id: str | None = None,
 ) -> ErrorReport:
     """The :class:`ErrorReport` of a rejected message."""
     return ErrorReport(
         robot_id=robot_id,
-        source=source,  # type: ignore[arg-type]
+        source=source,
         key_expr=key_expr,
         reason=reason,
         trial_id=trial_id,

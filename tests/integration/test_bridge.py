@@ -29,12 +29,13 @@ from services.robot_bridge.bridge import Bridge
 from services.robot_bridge.client import RobotClient
 from services.robot_bridge.gaits import command_from_released, load_released, reference_dir
 from services.robot_bridge.settings import BridgeSettings, SimRobotSettings, ZenohSettings
-from services.robot_bridge.sim_core import SimOptions
+from services.robot_bridge.sim_core import AmberSim, SimOptions
 from services.robot_bridge.sim_robot import SimRobot
 from services.robot_bridge.summary import TelemetryLog
 from services.robot_bridge.transport import open_session
 from shared import keys
 from shared.schemas.bridge import (
+    EVENT_END,
     GaitCommand,
     TrialState,
     TrialSummary,
@@ -141,6 +142,25 @@ def test_gait_from_the_optimizer_walks_20_steps(a_star: dict[str, Any]) -> None:
         summary = r.client.run_trial(cmd, timeout_s=120)
         assert isinstance(summary, TrialSummary)
         assert summary.walked and summary.steps_taken >= 20, summary.reason
+
+
+def test_spring_feet_robot_walks_the_rigid_gait_differently(a_star: dict[str, Any]) -> None:
+    """AMBER3M-SF emulation: the same gait on compliant feet, which neither the optimizer nor
+    the controller model, still walks but measurably slower."""
+    with rig("it-sf", sim=SimOptions(spring_feet=True)) as r:
+        info = r.bridge.query_robot_info()
+        assert info is not None and info.spring_feet and info.simulated
+        cmd = command_from_released(a_star, trial_id="sf-1", n_steps=20)
+        summary = r.client.run_trial(cmd)
+        assert isinstance(summary, TrialSummary) and summary.walked, summary.reason
+        assert summary.steps_taken == 20
+    rigid = AmberSim()
+    rigid.load(cmd)
+    while not rigid.step().events & EVENT_END:
+        pass
+    assert rigid.state is not None
+    assert summary.duration_s > rigid.state.t_s + 0.2  # longer steps on the springs
+    assert summary.mean_forward_velocity_mps < 0.99 * a_star["action"][0]
 
 
 def test_wrong_alpha_falls_and_is_reported_as_a_fall(a_star: dict[str, Any]) -> None:
