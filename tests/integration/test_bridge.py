@@ -77,13 +77,15 @@ def rig(
     *,
     real_time_factor: float = 0.0,
     watchdog_s: float = 0.5,
+    start_timeout_s: float = 2.0,
     in_process_robot: bool = True,
     sim: SimOptions | None = None,
 ) -> Iterator[Rig]:
     """Bridge (router, listening), robot and learner (clients), each with its own session."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bridge_settings = BridgeSettings(
-        robot_id=robot_id, listen=[endpoint], watchdog_timeout_s=watchdog_s
+        robot_id=robot_id, listen=[endpoint], watchdog_timeout_s=watchdog_s,
+        start_timeout_s=start_timeout_s,
     )
     with ExitStack() as stack:
         bridge_session = stack.enter_context(open_session(bridge_settings.zenoh))
@@ -315,6 +317,22 @@ def test_watchdog_aborts_when_telemetry_stops(a_star: dict[str, Any], tmp_path: 
         assert 0.25 <= waited < 1.5
         aborted = r.client.wait_state("dog-1", "aborted")
         assert "telemetry" in aborted.reason
+
+
+def test_watchdog_aborts_a_start_that_never_streams(
+    a_star: dict[str, Any], tmp_path: Path
+) -> None:
+    with rig("it-mute", start_timeout_s=0.5, in_process_robot=False) as r, \
+            robot_process(r.endpoint, "it-mute", tmp_path / "robot.log") as proc:
+        _wait(lambda: r.bridge.robot_model_id is not None and r.bridge.robot_alive, 60.0,
+              "robot process")
+        r.client.send_gait(command_from_released(a_star, trial_id="mute-1", n_steps=20))
+        r.client.wait_state("mute-1", "accepted", timeout_s=10)
+        os.kill(proc.pid, signal.SIGSTOP)  # loaded, then hangs before the start arrives
+        r.client.control("start", "mute-1")
+        summary = r.client.wait_summary("mute-1", timeout_s=5)
+        assert summary.outcome == "watchdog" and summary.frames_received == 0
+        assert "no telemetry within 0.5 s" in summary.reason
 
 
 def test_losing_the_robot_aborts_the_trial_at_once(a_star: dict[str, Any], tmp_path: Path) -> None:
