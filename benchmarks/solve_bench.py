@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         "warm median [s]": float(np.median(cw)) if cw else float("nan"),
         "cold median [s]": float(np.median(cc)),
         "warm p95 [s]": float(np.percentile(cw, 95)) if cw else float("nan"),
-        "MCOT gap": float(np.median(gaps)) if gaps else float("nan"),
+        "MCOT gap": float(np.median(gaps)) if gaps else float("nan"),  # median, see below
         "success": success,
         "build [s]": build,
     }
@@ -250,7 +250,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{k:16s} {v:8.3f}  target {'>=' if k == 'success' else '<='} {target}  "
               f"{'met' if ok else 'NOT met'}")
     if gaps:
-        print(f"MCOT gap max {100 * max(gaps):+.2f} %")
+        print(
+            f"MCOT gap over {len(gaps)} reference solves: median {100 * np.median(gaps):+.2f} %, "
+            f"mean {100 * np.mean(gaps):+.2f} %, max {100 * max(gaps):+.2f} % "
+            "(negative: the reference found a worse local minimum)"
+        )
     return 0
 
 

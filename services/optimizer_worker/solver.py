@@ -11,7 +11,10 @@ Starts:
   :data:`collocation.PAPER_ASTAR_SEED`) laid on its zero-dynamics manifold and retimed to
   ``step_length / velocity`` of the action;
 * warm: a previous solution of the same NLP (primal, and duals when given), IPOPT's
-  ``warm_start_init_point`` with small bound pushes.
+  ``warm_start_init_point``. A warm attempt is capped at :data:`WARM_MAX_ITER` iterations; if it
+  does not converge (a far or poor neighbour) the solve is retried once cold, unless the warm
+  attempt already used half of ``max_wall_time_s``. The result's ``iterations`` and
+  ``wall_time_s`` are the totals and its message says that a retry happened.
 
 IPOPT settings measured on this problem (see ``benchmarks/solve_bench.py``): the objective is
 scaled by 10 (the MCOT is ~0.06 while the constraints are O(1..100); unscaled, the monotone
@@ -52,6 +55,8 @@ from shared.schemas.gait import (
 ProgressCallback = Callable[[int, float], None]
 
 OBJECTIVE_SCALING = 10.0
+#: Iteration cap of a warm-started attempt; past it the solve restarts cold (see ``solve``).
+WARM_MAX_ITER = 150
 
 
 class _IterationForwarder(ca.Callback):
@@ -158,6 +163,7 @@ class GaitSolver:
         }
         warm: dict[str, Any] = {
             **base,
+            "ipopt.max_iter": min(o.max_iter, WARM_MAX_ITER),
             "ipopt.warm_start_init_point": "yes",
             "ipopt.warm_start_bound_push": 1e-3,
             "ipopt.warm_start_slack_bound_push": 1e-3,
@@ -223,6 +229,23 @@ class GaitSolver:
         else:
             x0 = self.initial_guess(a)
         sol = self._run(x0, p, warm_start, progress)
+        if (
+            warm_start is not None
+            and sol.status != "Solve_Succeeded"
+            and sol.wall_time_s < 0.5 * self.options.max_wall_time_s
+        ):
+            # A far or poor warm start: retry once from the cold seed guess.
+            retry = self._run(self.initial_guess(a), p, None, progress)
+            sol = _Solution(
+                x=retry.x,
+                lam_g=retry.lam_g,
+                lam_x=retry.lam_x,
+                status=retry.status,
+                message=f"{retry.message} (cold retry after the warm start ended with "
+                f"{sol.status} at {sol.iterations} iterations)",
+                iterations=sol.iterations + retry.iterations,
+                wall_time_s=sol.wall_time_s + retry.wall_time_s,
+            )
         return self._result(a, p, sol, warm_started=warm_start is not None)
 
     # ---- internals ------------------------------------------------------------------------

@@ -78,7 +78,7 @@ def test_warm_start_of_wrong_size_is_refused(solver: GaitSolver) -> None:
     assert info.value.field == "warm_start.x"
 
 
-def test_iteration_limit_is_a_failed_result_not_an_exception() -> None:
+def test_iteration_limit_is_a_failed_result_not_an_exception(astar_result) -> None:  # type: ignore[no-untyped-def]
     limited = GaitSolver(AmberParams(), SolverOptions(max_iter=3))
     seen: list[int] = []
     r = limited.solve(A_STAR, progress=lambda it, obj: seen.append(it))
@@ -86,6 +86,11 @@ def test_iteration_limit_is_a_failed_result_not_an_exception() -> None:
     assert r.status == "Maximum_Iterations_Exceeded"
     assert r.iterations == 3
     assert seen == [0, 1, 2, 3]
+    # a warm start that does not converge is retried cold once; totals are reported
+    r = limited.solve([0.5, 0.6, 0.15, -0.4, 0.3], warm_start=astar_result.warm_start)
+    assert not r.success and r.warm_started
+    assert r.iterations == 6
+    assert "cold retry" in r.message
 
 
 def test_solve_gait_uses_the_cached_solver_and_keeps_the_request_id(solver: GaitSolver) -> None:
