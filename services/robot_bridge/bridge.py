@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from services.robot_bridge.settings import BridgeSettings
-from services.robot_bridge.summary import TelemetryLog, summarize
+from services.robot_bridge.summary import TelemetryLog, TrialMetrics, summarize
 from services.robot_bridge.transport import (
     describe_error,
     error_report,
@@ -76,7 +76,7 @@ class Trial:
     ending: tuple[TrialOutcome, str, int, float] | None = None
 
     def __post_init__(self) -> None:
-        self.log = TelemetryLog(trial_id=self.command.trial_id)
+        self.log = TelemetryLog(trial_id=self.command.trial_id, keep_frames=False)
 
 
 class Bridge:
@@ -224,6 +224,7 @@ class Bridge:
                 self._state(cmd.trial_id, "refused", refusal)
                 return
             self.trial = Trial(command=cmd)
+            self.trial.log.metrics = TrialMetrics(cmd, self.params, self.model)
         # "accepted" is published when the robot confirms it loaded the gait
         self._pub_robot_gait.put(payload)
 

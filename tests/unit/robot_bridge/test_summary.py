@@ -12,7 +12,7 @@ from services.optimizer_worker import bezier
 from services.robot_bridge.gaits import command_from_released
 from services.robot_bridge.sim_core import AmberSim
 from services.robot_bridge.sim_robot import frames_to_batch
-from services.robot_bridge.summary import TelemetryLog, output_errors, summarize
+from services.robot_bridge.summary import TelemetryLog, TrialMetrics, output_errors, summarize
 from shared.robot_model import AmberParams, build_pinocchio_model
 from shared.schemas.bridge import EVENT_END, EVENT_STEP, Perturbation, TelemetryBatch
 
@@ -123,3 +123,32 @@ def test_no_frames_gives_a_summary_not_an_error(released_a_star: dict[str, Any])
     s = summarize(TelemetryLog(trial_id="none"), cmd, robot_id="r", outcome="watchdog",
                   reason="no telemetry", params=PARAMS, model=MODEL)
     assert not s.walked and s.frames_received == 0 and s.outcome == "watchdog"
+
+
+def test_streaming_metrics_equal_the_recomputed_ones(released_a_star: dict[str, Any]) -> None:
+    """Bounded-memory metrics fed one frame per batch (every impact on a batch boundary) give
+    the summary computed from all frames in batches of 50."""
+    cmd = command_from_released(released_a_star, trial_id="s", n_steps=4)
+    sim = AmberSim()
+    sim.load(cmd)
+    frames = []
+    while True:
+        f = sim.step()
+        frames.append(f)
+        if f.events & EVENT_END:
+            break
+    streamed = TelemetryLog(trial_id="s", keep_frames=False,
+                            metrics=TrialMetrics(cmd, PARAMS, MODEL))
+    kept = TelemetryLog(trial_id="s")
+    for i, f in enumerate(frames):
+        streamed.add(frames_to_batch("s", i, [f]))
+    for i in range(0, len(frames), 50):
+        kept.add(frames_to_batch("s", i, frames[i : i + 50]))
+    assert streamed.batches == []
+    a = summarize(streamed, cmd, robot_id="r", outcome="completed", params=PARAMS, model=MODEL)
+    b = summarize(kept, cmd, robot_id="r", outcome="completed", params=PARAMS, model=MODEL)
+    assert a.steps_taken == b.steps_taken == 4
+    for name in ("duration_s", "mean_forward_velocity_mps", "mcot", "tracking_error_rms_rad",
+                 "peak_impact_velocity_mps"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-9), name
+    assert a.peak_impact_velocity_mps > 0.3
