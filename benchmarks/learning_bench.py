@@ -192,6 +192,17 @@ def main() -> None:
                 + f" {sv.mean():.3f}+-{sv.std(ddof=1) / np.sqrt(len(sv)):.3f}"
                 + f" {1e3 * np.median(t):7.1f}"
             )
+    if "default" in methods and "paper" in methods and iters >= 30:
+        print("\ntargets at iteration 30 (default >= 0.9 on smooth families, ahead of paper):")
+        for fam in families:
+            d = res[(fam, "default")][0][:, 29]
+            p = res[(fam, "paper")][0][:, 29]
+            diff = d - p
+            se = np.sqrt(d.var(ddof=1) / d.size + p.var(ddof=1) / p.size)
+            ok = (d.mean() >= 0.9 or fam == "gp_paper") and d.mean() > p.mean()
+            print(f"  {fam:9s} default {d.mean():.3f} paper {p.mean():.3f} "
+                  f"ratio {d.mean() / p.mean():.2f} diff {diff.mean():+.3f}+-{se:.3f} "
+                  f"{'PASS' if ok else 'MISS'}")
     _plots(res, families, list(methods), iters)
     if args.timing_iters:
         _timing(space, args.timing_iters, args.sigma_op)
@@ -213,11 +224,16 @@ def _plots(
         fig, axes = plt.subplots(1, len(families), figsize=(5 * len(families), 4), squeeze=False)
         for ax, fam in zip(axes[0], families, strict=True):
             x = np.arange(1, iters + 1)
-            for name in names:
+            cmap = plt.get_cmap("tab20")
+            colors = [cmap(i) for i in range(20)]
+            for j, name in enumerate(names):
                 v = res[(fam, name)][k]
                 m, se = v.mean(0), v.std(0, ddof=1) / np.sqrt(v.shape[0])
-                ax.plot(x, m, label=name)
-                ax.fill_between(x, m - se, m + se, alpha=0.2)
+                style = ":" if name.startswith("alt:") else "--" if ":" in name else "-"
+                width = 2.2 if name in ("default", "paper") else 1.2
+                c = colors[(2 * j) % 20 if j < 10 else (2 * j + 1) % 20]
+                ax.plot(x, m, style, color=c, lw=width, label=name)
+                ax.fill_between(x, m - se, m + se, color=c, alpha=0.15)
             ax.set_title(fam)
             ax.set_xlabel("iteration")
             ax.set_ylabel(f"normalized utility ({label})")

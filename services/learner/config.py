@@ -5,6 +5,17 @@ algorithm (Tucker et al., ICRA 2021, code ``maegant/ICRA2021-LearningHZD``): fix
 hyperparameters, kernel on raw action units, one random line through ``a*`` per iteration toward
 a random grid action with off-grid points spaced by the discretization, ``a*`` = argmax of the
 posterior mean over the executed actions.
+
+The line step of the released code is ``delta * u`` (``delta`` the discretization, elementwise;
+``u`` the unit raw-unit direction to a random grid action): the executed actions of both
+experiments are ``a*_{i-1} + n delta * u`` with odd as well as even ``n`` (see
+``tests/unit/learner/test_paper_replay.py``), so the step is one discretization, not two.
+
+Deliberate differences from the released code, none of which changes the distribution of a
+batch in a measurable way: the first batch is distinct (the code draws with replacement); the
+copy of ``a*`` on the line is dropped from ``S`` (it duplicates the executed ``a*``); when 50
+Thompson draws give no distinct argmax, the batch is completed by posterior mean (the code then
+repeats an action).
 """
 
 from __future__ import annotations
