@@ -7,6 +7,8 @@ bash "$root/scripts/bootstrap.sh"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 venv="${GAITPREF_VENV:-$root/.venv}"
 if [ "$#" -eq 0 ]; then
-  set -- solve --velocity 0.44 --clearance-tau 0.54 --clearance 0.076 --impact-velocity -0.6 --step-length 0.32
+  # the whole loop embedded: redis-server, an optimizer worker, bridge, simulated robot,
+  # simulated operator; all started here and stopped by pid at the end
+  set -- demo --iterations 5
 fi
 exec "$venv/bin/gaitpref" "$@"
