@@ -16,6 +16,14 @@ Mesh: ``N = n_nodes`` mesh points, ``h = T / (N - 1)``. Hermite-Simpson (default
 points (mesh points at even ``k``, interval midpoints at odd ``k``), ``t_k = k h / 2``.
 Trapezoidal: ``K = N``, ``t_k = k h``. ``x = [q; v]``, ``f = [v; a]``.
 
+Scheme and mesh, chosen by forward simulation (``verify.verify_gait``, 10 steps, worst relative
+error of step time / velocity / step length against the optimizer's): Hermite-Simpson at the
+paper's a* (T = 0.745 s): N = 7: 10 %, 9: 0.75 %, 10: 0.5 %, 11: 0.35 %, 13: 0.19 %;
+trapezoidal N = 15: 7.5 %, 25: 7.9 %. Slow steps are the hard case: the slowest grid corner
+(v = 0.30 m/s, L = 0.40 m, T = 1.37 s) gives 19 % at N = 10, 5.6 % at 13, 3.8 % at 14, 2.7 % at
+15 and 1.9 % at 16; T = 1.17 s gives 7.7 % at 10 and 1.8 % at 13; the fastest (T = 0.35 s)
+0.05 % at 10. Hence Hermite-Simpson with N = 16 (``SolverOptions.n_nodes``, K = 31 points).
+
 Constraints (what an independent verifier recomputes from :class:`GaitTrajectory`)
 ---------------------------------------------------------------------------------
 Below ``c`` is :meth:`AmberParams.phase_coefficients`, ``dth = theta_minus - theta_plus``,
@@ -36,8 +44,8 @@ coefficient, ``eps`` = ``SolverOptions.epsilon``. Equalities hold to the solver'
 5. Stance contact, every point: ``f_z >= min_normal_force_n``; ``|f_x| <= mu f_z``.
 6. Phase rate, every point: ``c v >= 0.01`` [m/s] (tau increases along the step).
 7. Swing (left) toe height, interior points ``0 < k < K-1``: ``p_L,z(q_k) >= 0``.
-8. First point: ``p_R(q_0) = 0`` (stance toe at the origin), ``J_R v_0 = 0``, ``y_0 = 0``,
-   ``yd_0 = 0``, ``theta_plus = c q_0``; the new swing toe lifts off: ``J_L,z(q_0) v_0 >= 0``.
+8. First point: ``p_R(q_0) = 0`` (stance toe at the origin), ``y_0 = 0``, ``yd_0 = 0``,
+   ``theta_plus = c q_0``; the new swing toe lifts off: ``J_L,z(q_0) v_0 >= 0``.
 9. Last point (pre-impact ``x^- = x_{K-1}``): ``theta_minus = c q_{K-1}``; ``dth >= 0.05`` m;
    ``J_L,z v_{K-1} <= 0`` (moving down); the stance toe is back at the origin,
    ``p_R(q_{K-1}) = 0`` (only its acceleration is constrained inside the step, as in FROST; this
@@ -56,7 +64,11 @@ coefficient, ``eps`` = ``SolverOptions.epsilon``. Equalities hold to the solver'
     impact velocity ``J_L,z(q_{K-1}) v_{K-1}`` in ``a_3 +- delta_3``; step length
     ``p_L,x(q_{K-1}) - p_R,x(q_{K-1})`` in ``a_4 +- delta_4``.
 13. Box bounds: ``T`` in ``step_time_bounds_s``; ``|u| <= torque_limit_nm``; actuated joints
-    within the hardware limits; ``|v_act| <= joint_velocity_limit_radps``.
+    within the hardware limits; ``|v_act| <= joint_velocity_limit_radps``. Generous boxes that
+    only keep IPOPT's iterates sane (inactive at every solution seen): base x in [-2, 2] m,
+    base z in [0.5, 2] m, pitch in [-1, 1] rad, base velocities within +-3 m/s, accelerations
+    within +-500, ``f_x`` in [-2000, 2000] N, ``f_z`` in [0, 2000] N, ``alpha`` in [-pi, pi],
+    ``F_x`` in [-50, 50] N s, ``F_z`` in [0, 100] N s.
 
 Cost: mechanical cost of transport (paper Eq. MCOT), ``MCOT = int sum_i |u_i v_act,i| dt /
 (m g d)``, ``d = q_{K-1,x} - q_{0,x}``, with the quadrature of the scheme (Simpson weights

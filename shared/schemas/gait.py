@@ -29,7 +29,7 @@ class SolverOptions(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    n_nodes: Annotated[int, Field(ge=5, le=200)] = 10
+    n_nodes: Annotated[int, Field(ge=5, le=200)] = 16
     scheme: Literal["hermite_simpson", "trapezoidal"] = "hermite_simpson"
     tol: Annotated[float, Field(gt=0)] = 1e-6
     constr_viol_tol: Annotated[float, Field(gt=0)] = 1e-6

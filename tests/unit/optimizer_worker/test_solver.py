@@ -98,3 +98,44 @@ def test_solve_gait_uses_the_cached_solver_and_keeps_the_request_id(solver: Gait
     assert get_solver(AmberParams(), req.options) is solver
     with pytest.raises(InputError):
         solve_gait(req, solver=GaitSolver(AmberParams(), SolverOptions(n_nodes=6)))
+
+
+def test_trajectory_satisfies_the_dynamics_and_the_impact_in_pinocchio(astar_result) -> None:  # type: ignore[no-untyped-def]
+    """Re-evaluate the returned trajectory with Pinocchio (independent of the CasADi model)."""
+    import pinocchio as pin
+
+    from shared.robot_model import LEFT_TOE, RIGHT_TOE, build_pinocchio_model, swap_legs
+
+    params = AmberParams()
+    model = build_pinocchio_model(params)
+    data = model.createData()
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    right, left = model.getFrameId(RIGHT_TOE), model.getFrameId(LEFT_TOE)
+    tr = astar_result.trajectory
+    worst = 0.0
+    for q, v, a, u, lam in zip(tr.q, tr.v, tr.a, tr.u_nm, tr.contact_force_n, strict=True):
+        q, v, a = np.asarray(q), np.asarray(v), np.asarray(a)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        J = pin.getFrameJacobian(model, data, right, lwa)[[0, 2], :]
+        tau = pin.rnea(model, data, q, v, a)
+        gen = np.zeros(7)
+        gen[3:] = u
+        worst = max(worst, float(np.max(np.abs(tau - gen - J.T @ np.asarray(lam)))))
+    assert worst <= 1e-6
+    # impact + relabel of x(T) gives x(0) (base x excluded)
+    q_m = np.asarray(tr.x_minus[:7])
+    v_m = np.asarray(tr.x_minus[7:])
+    pin.computeJointJacobians(model, data, q_m)
+    pin.updateFramePlacements(model, data)
+    J_l = pin.getFrameJacobian(model, data, left, lwa)[[0, 2], :]
+    v_p = pin.impulseDynamics(model, data, q_m, v_m, J_l, 0.0, 0.0)
+    x_plus = swap_legs(np.concatenate([q_m, v_p]))
+    assert np.max(np.abs(x_plus[1:] - np.asarray(astar_result.x0)[1:])) <= 1e-6
+    assert np.allclose(data.impulse_c, tr.impact_impulse_ns, atol=1e-6)
+    # step length and impact velocity from the toes
+    p_left = data.oMf[left].translation
+    p_right = data.oMf[right].translation
+    assert p_left[0] - p_right[0] == pytest.approx(astar_result.essential.step_length_m, abs=1e-9)
+    assert abs(p_left[2]) <= 1e-6 and np.allclose(p_right[[0, 2]], 0.0, atol=1e-6)
+    assert (J_l @ v_m)[1] == pytest.approx(astar_result.essential.impact_velocity_mps, abs=1e-9)
