@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
         if max_iter is not None:
             overrides["max_iter"] = max_iter
         try:
-            options = SolverOptions(**overrides)
+            options = SolverOptions.model_validate(overrides)
         except ValidationError as exc:
             err = exc.errors()[0]
             name = "--nodes" if err["loc"][0] == "n_nodes" else "--max-iter"

@@ -41,7 +41,7 @@ import numpy as np
 from services.optimizer_worker import collocation as col
 from shared.action_space import ActionSpace
 from shared.errors import InputError
-from shared.robot_model import NU, AmberParams
+from shared.robot_model import AmberParams
 from shared.schemas.gait import (
     EssentialValues,
     GaitRequest,
@@ -206,7 +206,8 @@ class GaitSolver:
 
         Args:
             action: ``(5,)`` essential-constraint targets [m/s, -, m, m/s, m].
-            warm_start: a previous solution of this same NLP (same model and options).
+            warm_start: a previous solution of this same NLP (same model and options). Its duals
+                are used when both ``lam_g`` and ``lam_x`` fit this NLP, else a primal start.
             progress: called as ``progress(iteration, objective)`` every IPOPT iteration.
 
         Returns:
@@ -356,7 +357,7 @@ class GaitSolver:
                 step_length_m=float(ess[4]),
             ),
             mcot=float(mcot),
-            peak_torque_nm=float(np.max(np.abs(parts["u"]))) if NU else 0.0,
+            peak_torque_nm=float(np.max(np.abs(parts["u"]))),
             min_normal_force_n=float(np.min(fz)),
             max_friction_ratio=float(np.max(ratio)),
             trajectory=trajectory,
