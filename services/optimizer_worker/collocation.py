@@ -485,6 +485,24 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     )
 
 
+def resample(source: GaitNlp, x: FloatArray, target: GaitNlp) -> FloatArray:
+    """A solution of ``source`` interpolated onto ``target``'s mesh (linear in ``t / T``).
+
+    Global variables are copied; every per-point array is interpolated over normalized time.
+    The result is clipped to ``target``'s bounds (an initial guess for a finer mesh).
+    """
+    parts = source.layout.unpack(x)
+    s_from = np.linspace(0.0, 1.0, source.structure.n_points)
+    s_to = np.linspace(0.0, 1.0, target.structure.n_points)
+    out: dict[str, Any] = dict(parts)
+    for name in ("q", "v", "a", "u", "lam"):
+        arr = parts[name]
+        out[name] = np.stack(
+            [np.interp(s_to, s_from, arr[:, j]) for j in range(arr.shape[1])], axis=1
+        )
+    return np.clip(target.layout.pack(out), target.lbx, target.ubx)
+
+
 def point_times(structure: NlpStructure, step_time_s: float) -> FloatArray:
     """``(K,)`` times of the collocation points [s]."""
     return np.linspace(0.0, step_time_s, structure.n_points)

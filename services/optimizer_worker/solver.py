@@ -9,7 +9,9 @@ Starts:
 
 * cold: the nearest seed gait (by default the paper's released AMBER-P a* gait,
   :data:`collocation.PAPER_ASTAR_SEED`) laid on its zero-dynamics manifold and retimed to
-  ``step_length / velocity`` of the action;
+  ``step_length / velocity`` of the action, solved first on a coarse mesh
+  (:data:`COARSE_NODES`), whose solution, resampled, starts the solve on the requested mesh
+  (the seed directly if the coarse solve fails);
 * warm: a previous solution of the same NLP (primal, and duals when given), IPOPT's
   ``warm_start_init_point``. A warm attempt is capped at :data:`WARM_MAX_ITER` iterations; if it
   does not converge (a far or poor neighbour) the solve is retried once cold, unless the warm
@@ -57,6 +59,8 @@ ProgressCallback = Callable[[int, float], None]
 OBJECTIVE_SCALING = 10.0
 #: Iteration cap of a warm-started attempt; past it the solve restarts cold (see ``solve``).
 WARM_MAX_ITER = 150
+#: Mesh of the coarse solve a cold solve starts from (see ``GaitSolver._cold_solve``).
+COARSE_NODES = 10
 
 
 class _IterationForwarder(ca.Callback):
@@ -114,6 +118,8 @@ class GaitSolver:
         action_space: bounds the actions are validated against (paper Table I by default).
         smooth_abs_w: smoothing of the MCOT's absolute value [W] (a smaller value is closer to
             the exact MCOT but much slower to solve; benchmarks use it for reference solves).
+        coarse_nodes: mesh of the coarse solve that starts a cold solve (None: start the
+            fine mesh from the seed directly); unused when ``options.n_nodes`` is not larger.
     """
 
     def __init__(
@@ -124,6 +130,7 @@ class GaitSolver:
         seeds: Sequence[col.SeedGait] | None = None,
         action_space: ActionSpace | None = None,
         smooth_abs_w: float = col.SMOOTH_ABS_W,
+        coarse_nodes: int | None = COARSE_NODES,
     ) -> None:
         t0 = time.perf_counter()
         self.params = params if params is not None else AmberParams()
@@ -171,6 +178,16 @@ class GaitSolver:
             "ipopt.mu_init": 1e-2,
         }
         self._cold = ca.nlpsol("gait_cold", "ipopt", problem, base)
+        self._coarse: GaitSolver | None = None
+        if coarse_nodes is not None and coarse_nodes < o.n_nodes:
+            self._coarse = GaitSolver(
+                self.params,
+                o.model_copy(update={"n_nodes": coarse_nodes}),
+                seeds=self.seeds,
+                action_space=self.action_space,
+                smooth_abs_w=smooth_abs_w,
+                coarse_nodes=None,
+            )
         self._warm = ca.nlpsol("gait_warm", "ipopt", problem, warm)
         self.build_time_s = time.perf_counter() - t0
 
@@ -219,6 +236,9 @@ class GaitSolver:
         """
         a = self.action_space.check(action)
         p = self.parameters(a)
+        self._forwarder.iteration = 0
+        if self._coarse is not None:
+            self._coarse._forwarder.iteration = 0
         if warm_start is not None:
             x0 = np.asarray(warm_start.x, dtype=float)
             if x0.shape != (self.n_x,):
@@ -227,27 +247,40 @@ class GaitSolver:
                     f"has {x0.size} values, this NLP has {self.n_x}",
                     "warm-start only from a solution of the same options (n_nodes, scheme)",
                 )
+            sol = self._run(x0, p, warm_start, progress)
+            if (
+                sol.status != "Solve_Succeeded"
+                and sol.wall_time_s < 0.5 * self.options.max_wall_time_s
+            ):
+                # A far or poor warm start: retry once cold.
+                retry = self._cold_solve(a, p, progress)
+                note = (
+                    f"cold retry after the warm start ended with {sol.status} at "
+                    f"{sol.iterations} iterations"
+                )
+                sol = _chain(sol, retry, note)
         else:
-            x0 = self.initial_guess(a)
-        sol = self._run(x0, p, warm_start, progress)
-        if (
-            warm_start is not None
-            and sol.status != "Solve_Succeeded"
-            and sol.wall_time_s < 0.5 * self.options.max_wall_time_s
-        ):
-            # A far or poor warm start: retry once from the cold seed guess.
-            retry = self._run(self.initial_guess(a), p, None, progress)
-            sol = _Solution(
-                x=retry.x,
-                lam_g=retry.lam_g,
-                lam_x=retry.lam_x,
-                status=retry.status,
-                message=f"{retry.message} (cold retry after the warm start ended with "
-                f"{sol.status} at {sol.iterations} iterations)",
-                iterations=sol.iterations + retry.iterations,
-                wall_time_s=sol.wall_time_s + retry.wall_time_s,
-            )
+            sol = self._cold_solve(a, p, progress)
         return self._result(a, p, sol, warm_started=warm_start is not None)
+
+    def _cold_solve(
+        self, a: np.ndarray, p: np.ndarray, progress: ProgressCallback | None
+    ) -> _Solution:
+        """Seed guess -> coarse-mesh solve -> resampled onto this mesh -> solve."""
+        if self._coarse is None:
+            return self._run(self.initial_guess(a), p, None, progress)
+        n_coarse = self._coarse.options.n_nodes
+        coarse = self._coarse._run(self._coarse.initial_guess(a), p, None, progress)
+        self._forwarder.iteration = self._coarse._forwarder.iteration  # continuous numbering
+        if coarse.status == "Solve_Succeeded":
+            x0 = col.resample(self._coarse.nlp, coarse.x, self.nlp)
+            fine = self._run(x0, p, None, progress)
+            return _chain(coarse, fine, f"started from a {n_coarse}-node solve")
+        if coarse.wall_time_s >= 0.5 * self.options.max_wall_time_s:
+            return coarse
+        fine = self._run(self.initial_guess(a), p, None, progress)
+        note = f"seeded directly after the {n_coarse}-node solve ended with {coarse.status}"
+        return _chain(coarse, fine, note)
 
     # ---- internals ------------------------------------------------------------------------
     def _run(
@@ -270,7 +303,6 @@ class GaitSolver:
                 args["lam_x0"] = lam_x
                 solver = self._warm
         self._forwarder.target = progress
-        self._forwarder.iteration = 0
         t0 = time.perf_counter()
         try:
             out = solver(**args)
@@ -366,6 +398,19 @@ class GaitSolver:
                 x=sol.x.tolist(), lam_g=sol.lam_g.tolist(), lam_x=sol.lam_x.tolist()
             ),
         )
+
+
+def _chain(first: _Solution, second: _Solution, note: str) -> _Solution:
+    """``second`` with the iterations and wall time of both and ``note`` in its message."""
+    return _Solution(
+        x=second.x,
+        lam_g=second.lam_g,
+        lam_x=second.lam_x,
+        status=second.status,
+        message=f"{second.message} ({note})",
+        iterations=first.iterations + second.iterations,
+        wall_time_s=first.wall_time_s + second.wall_time_s,
+    )
 
 
 _MESSAGES = {

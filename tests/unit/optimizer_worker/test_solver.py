@@ -84,12 +84,14 @@ def test_iteration_limit_is_a_failed_result_not_an_exception(astar_result) -> No
     r = limited.solve(A_STAR, progress=lambda it, obj: seen.append(it))
     assert not r.success
     assert r.status == "Maximum_Iterations_Exceeded"
-    assert r.iterations == 3
-    assert seen == [0, 1, 2, 3]
+    # the coarse-mesh start fails too, then the fine mesh is seeded directly: 3 + 3 iterations
+    assert r.iterations == 6
+    assert "seeded directly" in r.message
+    assert seen == list(range(8))
     # a warm start that does not converge is retried cold once; totals are reported
     r = limited.solve([0.5, 0.6, 0.15, -0.4, 0.3], warm_start=astar_result.warm_start)
     assert not r.success and r.warm_started
-    assert r.iterations == 6
+    assert r.iterations == 9
     assert "cold retry" in r.message
 
 
