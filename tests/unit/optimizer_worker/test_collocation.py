@@ -126,3 +126,22 @@ def test_initial_guess_is_within_bounds_and_nearly_feasible(nlp: col.GaitNlp) ->
     ess = np.asarray(nlp.evaluate(x0, p)[0]).ravel()
     assert ess[4] == pytest.approx(0.319, rel=0.05)
     assert ess[2] > 0.05
+
+
+def test_resample_keeps_globals_and_end_points(nlp: col.GaitNlp) -> None:
+    fine = col.build_nlp(
+        AmberParams(),
+        col.NlpStructure(
+            n_nodes=9, scheme="hermite_simpson", epsilon=15.0, min_normal_force_n=10.0
+        ),
+    )
+    x = col.guess_from_seed(nlp, col.PAPER_ASTAR_SEED)
+    y = col.resample(nlp, x, fine)
+    a, b = nlp.layout.unpack(x), fine.layout.unpack(y)
+    assert b["q"].shape == (17, 7)
+    for name in ("T", "alpha", "theta_plus", "theta_minus", "impulse"):
+        assert np.allclose(a[name], b[name])
+    for name in ("q", "v", "u"):
+        assert np.allclose(a[name][[0, -1]], b[name][[0, -1]])
+    # the fine guess interpolates the coarse one: midway point of the coarse mesh is matched
+    assert np.allclose(b["q"][8], a["q"][6])
