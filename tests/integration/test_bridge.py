@@ -252,8 +252,13 @@ def test_emergency_stop_stops_the_robot_at_once(a_star: dict[str, Any]) -> None:
         latency = time.monotonic() - t0
         assert summary.outcome == "estopped" and not summary.walked
         assert latency < 0.3
-        # the robot stopped within a few control periods of the request
-        assert r.robot is not None and not r.robot.running
+        # the robot stopped within a few control periods of the request: its control thread
+        # publishes the final status and then exits, so allow it a moment to finish
+        assert r.robot is not None
+        deadline = time.monotonic() + 0.2
+        while r.robot.running and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert not r.robot.running
         assert summary.duration_s < 0.5 + latency + 0.3
 
 
