@@ -7,6 +7,7 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from shared.errors import InputError
@@ -31,15 +32,15 @@ def _summary(result: GaitResult, console: Console) -> None:
     )
     achieved = result.essential.as_list()
     for name, i in names:
-        table.add_row(name, f"{result.action[i]:.4f}", f"{achieved[i]:.4f}")
-    table.add_row("step time [s]", "", f"{result.step_time_s:.4f}")
-    table.add_row("MCOT [-]", "", f"{result.mcot:.4f}")
-    table.add_row("peak |u| [N m]", "", f"{result.peak_torque_nm:.2f}")
-    table.add_row("min normal force [N]", "", f"{result.min_normal_force_n:.2f}")
-    table.add_row("max friction ratio [-]", "", f"{result.max_friction_ratio:.3f}")
+        table.add_row(escape(name), f"{result.action[i]:.4f}", f"{achieved[i]:.4f}")
+    table.add_row(escape("step time [s]"), "", f"{result.step_time_s:.4f}")
+    table.add_row(escape("MCOT [-]"), "", f"{result.mcot:.4f}")
+    table.add_row(escape("peak |u| [N m]"), "", f"{result.peak_torque_nm:.2f}")
+    table.add_row(escape("min normal force [N]"), "", f"{result.min_normal_force_n:.2f}")
+    table.add_row(escape("max friction ratio [-]"), "", f"{result.max_friction_ratio:.3f}")
     table.add_row("IPOPT status", "", result.status)
     table.add_row("iterations", "", str(result.iterations))
-    table.add_row("wall time [s]", "", f"{result.wall_time_s:.3f}")
+    table.add_row(escape("wall time [s]"), "", f"{result.wall_time_s:.3f}")
     table.add_row("max violation", "", f"{result.max_violation:.2e}")
     table.add_row("model id", "", result.model_id)
     console.print(table)

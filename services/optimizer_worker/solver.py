@@ -14,9 +14,12 @@ Starts:
   (the seed directly if the coarse solve fails);
 * warm: a previous solution of the same NLP (primal, and duals when given), IPOPT's
   ``warm_start_init_point``. A warm attempt is capped at :data:`WARM_MAX_ITER` iterations; if it
-  does not converge (a far or poor neighbour) the solve is retried once cold, unless the warm
-  attempt already used half of ``max_wall_time_s``. The result's ``iterations`` and
-  ``wall_time_s`` are the totals and its message says that a retry happened.
+  does not converge (a far or poor neighbour) the solve is retried once cold.
+
+``max_wall_time_s`` bounds the whole solve, all attempts together: each IPOPT run has it as
+``max_wall_time`` and the iteration callback stops a later attempt once the solve's deadline has
+passed. The result's ``iterations`` and ``wall_time_s`` are the totals over all attempts and its
+message says which attempts ran.
 
 IPOPT settings measured on this problem (see ``benchmarks/solve_bench.py``): the objective is
 scaled by 10 (the MCOT is ~0.06 while the constraints are O(1..100); unscaled, the monotone
@@ -71,6 +74,8 @@ class _IterationForwarder(ca.Callback):
         self._sizes = {"x": nx, "f": 1, "g": ng, "lam_x": nx, "lam_g": ng, "lam_p": n_p}
         self.target: ProgressCallback | None = None
         self.iteration = 0
+        #: ``time.perf_counter()`` after which IPOPT is asked to stop (the whole solve's budget).
+        self.deadline: float | None = None
         self.construct("iteration_forwarder", {})
 
     def get_n_in(self) -> int:
@@ -93,7 +98,8 @@ class _IterationForwarder(ca.Callback):
         if self.target is not None:
             self.target(self.iteration, float(arg[1]))
         self.iteration += 1
-        return [0]
+        # A non-zero return asks IPOPT to stop (status User_Requested_Stop).
+        return [int(self.deadline is not None and time.perf_counter() > self.deadline)]
 
 
 @dataclass(frozen=True)
@@ -236,9 +242,12 @@ class GaitSolver:
         """
         a = self.action_space.check(action)
         p = self.parameters(a)
+        deadline = time.perf_counter() + self.options.max_wall_time_s
         self._forwarder.iteration = 0
+        self._forwarder.deadline = deadline
         if self._coarse is not None:
             self._coarse._forwarder.iteration = 0
+            self._coarse._forwarder.deadline = deadline
         if warm_start is not None:
             x0 = np.asarray(warm_start.x, dtype=float)
             if x0.shape != (self.n_x,):
@@ -248,10 +257,7 @@ class GaitSolver:
                     "warm-start only from a solution of the same options (n_nodes, scheme)",
                 )
             sol = self._run(x0, p, warm_start, progress)
-            if (
-                sol.status != "Solve_Succeeded"
-                and sol.wall_time_s < 0.5 * self.options.max_wall_time_s
-            ):
+            if sol.status != "Solve_Succeeded" and time.perf_counter() < deadline:
                 # A far or poor warm start: retry once cold.
                 retry = self._cold_solve(a, p, progress)
                 note = (
@@ -276,8 +282,17 @@ class GaitSolver:
             x0 = col.resample(self._coarse.nlp, coarse.x, self.nlp)
             fine = self._run(x0, p, None, progress)
             return _chain(coarse, fine, f"started from a {n_coarse}-node solve")
-        if coarse.wall_time_s >= 0.5 * self.options.max_wall_time_s:
-            return coarse
+        if self._forwarder.deadline is not None and time.perf_counter() > self._forwarder.deadline:
+            # out of time: report the coarse iterate on this mesh (not a converged solution)
+            return _Solution(
+                x=col.resample(self._coarse.nlp, coarse.x, self.nlp),
+                lam_g=np.zeros(self.nlp.lbg.size),
+                lam_x=np.zeros(self.n_x),
+                status=coarse.status,
+                message=f"{coarse.message} (in the {n_coarse}-node start)",
+                iterations=coarse.iterations,
+                wall_time_s=coarse.wall_time_s,
+            )
         fine = self._run(self.initial_guess(a), p, None, progress)
         note = f"seeded directly after the {n_coarse}-node solve ended with {coarse.status}"
         return _chain(coarse, fine, note)
@@ -418,6 +433,7 @@ _MESSAGES = {
     "Solved_To_Acceptable_Level": "stopped at IPOPT's acceptable level (not optimal)",
     "Maximum_Iterations_Exceeded": "iteration limit reached before convergence",
     "Maximum_WallTime_Exceeded": "wall-time limit reached before convergence",
+    "User_Requested_Stop": "the solve's wall-time budget (max_wall_time_s) ran out",
     "Infeasible_Problem_Detected": "the constraints appear locally infeasible for this action",
     "Restoration_Failed": "IPOPT's feasibility restoration failed",
 }

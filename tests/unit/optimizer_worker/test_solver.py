@@ -141,3 +141,15 @@ def test_trajectory_satisfies_the_dynamics_and_the_impact_in_pinocchio(astar_res
     assert p_left[0] - p_right[0] == pytest.approx(astar_result.essential.step_length_m, abs=1e-9)
     assert abs(p_left[2]) <= 1e-6 and np.allclose(p_right[[0, 2]], 0.0, atol=1e-6)
     assert (J_l @ v_m)[1] == pytest.approx(astar_result.essential.impact_velocity_mps, abs=1e-9)
+
+
+def test_wall_time_budget_covers_every_attempt(astar_result) -> None:  # type: ignore[no-untyped-def]
+    budget = 0.2
+    short = GaitSolver(AmberParams(), SolverOptions(max_wall_time_s=budget))
+    hard = [0.6, 0.7, 0.05, -0.7, 0.25]  # needs hundreds of iterations
+    for warm in (None, astar_result.warm_start):
+        r = short.solve(hard, warm_start=warm)
+        assert not r.success
+        assert r.status in ("User_Requested_Stop", "Maximum_WallTime_Exceeded")
+        assert r.wall_time_s < budget + 0.5
+        assert r.trajectory is not None and len(r.trajectory.q) == 31
