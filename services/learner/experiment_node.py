@@ -20,9 +20,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from services.learner.experiment import EventCallback, ExperimentService
 from services.learner.experiment_settings import ExperimentSettings
-from services.robot_bridge.transport import reliable_publisher
+from services.robot_bridge.transport import JsonInbox, reliable_publisher
 from shared import keys
-from shared.errors import ServiceUnavailableError
 from shared.schemas.experiment import (
     ExperimentError,
     ExperimentRecord,
@@ -142,7 +141,7 @@ def run(
             return service.run(stop=stop)
 
 
-class ExperimentClient:
+class ExperimentClient(JsonInbox):
     """An operator's client of one experiment: watch its state, send preferences, get acks.
 
     Args:
@@ -151,58 +150,37 @@ class ExperimentClient:
     """
 
     def __init__(self, session: zenoh.Session, experiment_id: str) -> None:
-        self.session = session
+        super().__init__(
+            session,
+            peer=f"experiment {experiment_id}",
+            fix="check that the experiment service runs (gaitpref experiment run) and that both "
+            "join the same zenoh router (--connect)",
+        )
         self.experiment_id = experiment_id
         self.key = {leaf: keys.experiment_key(experiment_id, leaf)
                     for leaf in keys.EXPERIMENT_LEAVES}
         self.states: list[ExperimentState] = []
         self.acks: list[PreferenceAck] = []
         self.errors: list[ExperimentError] = []
-        self._cond = threading.Condition()
-        self._entities: list[Any] = []
         self._state_listeners: list[Callable[[ExperimentState], None]] = []
 
     def start(self) -> ExperimentClient:
         s, k = self.session, self.key
         self._pub = reliable_publisher(s, k[keys.EXPERIMENT_PREFERENCE_LEAF], command=True)
         self._entities.append(self._pub)
-        for leaf, model, store in (
-            (keys.EXPERIMENT_STATE_LEAF, ExperimentState, self.states),
-            (keys.EXPERIMENT_ACK_LEAF, PreferenceAck, self.acks),
-            (keys.EXPERIMENT_ERRORS_LEAF, ExperimentError, self.errors),
-        ):
-            self._entities.append(s.declare_subscriber(k[leaf], self._store(model, store)))
+        self._subscribe(k[keys.EXPERIMENT_STATE_LEAF], ExperimentState, self.states,
+                        self._notify_state)
+        self._subscribe(k[keys.EXPERIMENT_ACK_LEAF], PreferenceAck, self.acks)
+        self._subscribe(k[keys.EXPERIMENT_ERRORS_LEAF], ExperimentError, self.errors)
         return self
-
-    def close(self) -> None:
-        for ent in reversed(self._entities):
-            ent.undeclare()
-        self._entities.clear()
-
-    def __enter__(self) -> ExperimentClient:
-        return self.start()
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     def on_state(self, fn: Callable[[ExperimentState], None]) -> None:
         """Call ``fn`` with every state message (from zenoh's receive thread)."""
         self._state_listeners.append(fn)
 
-    def _store(self, model: Any, store: list[Any]) -> Callable[[Any], None]:
-        def handler(sample: Any) -> None:
-            try:
-                msg = model.model_validate_json(sample.payload.to_bytes())
-            except ValueError:
-                return
-            with self._cond:
-                store.append(msg)
-                self._cond.notify_all()
-            if isinstance(msg, ExperimentState):
-                for fn in self._state_listeners:
-                    fn(msg)
-
-        return handler
+    def _notify_state(self, msg: ExperimentState) -> None:
+        for fn in self._state_listeners:
+            fn(msg)
 
     def query_state(self, *, timeout_s: float = 5.0) -> ExperimentState | None:
         """The service's current state (zenoh ``get`` on the state key), or None if no reply."""
@@ -213,27 +191,6 @@ class ExperimentClient:
                 except ValueError:
                     continue
         return None
-
-    def wait_for(self, predicate: Callable[[], T | None], timeout_s: float) -> T:
-        """Block until ``predicate()`` returns something other than None.
-
-        Raises:
-            ServiceUnavailableError: if it does not within ``timeout_s``.
-        """
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                got = predicate()
-                if got is not None:
-                    return got
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise ServiceUnavailableError(
-                        f"experiment {self.experiment_id}: no answer within {timeout_s:g} s. "
-                        "Fix: check that the experiment service runs (gaitpref experiment run) "
-                        "and that both join the same zenoh router (--connect)"
-                    )
-                self._cond.wait(left)
 
     def wait_state(self, predicate: Callable[[ExperimentState], bool], *,
                    timeout_s: float = 60.0) -> ExperimentState:

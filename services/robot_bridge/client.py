@@ -7,14 +7,11 @@ benchmark) can wait for them.
 
 from __future__ import annotations
 
-import threading
 import time
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Literal, TypeVar
 
-from services.robot_bridge.transport import reliable_publisher
+from services.robot_bridge.transport import JsonInbox, reliable_publisher
 from shared import keys
-from shared.errors import ServiceUnavailableError
 from shared.schemas.bridge import (
     ErrorReport,
     GaitCommand,
@@ -29,7 +26,7 @@ if TYPE_CHECKING:
 T = TypeVar("T")
 
 
-class RobotClient:
+class RobotClient(JsonInbox):
     """Learner-side client of one robot's bridge.
 
     Args:
@@ -38,50 +35,26 @@ class RobotClient:
     """
 
     def __init__(self, session: zenoh.Session, robot_id: str) -> None:
-        self.session = session
+        super().__init__(
+            session,
+            peer=f"robot {robot_id}",
+            fix="check that the bridge and the robot are running and share an endpoint",
+        )
         self.robot_id = robot_id
         self.key = {leaf: keys.robot_key(robot_id, leaf) for leaf in keys.ROBOT_LEAVES}
         self.states: list[TrialState] = []
         self.summaries: list[TrialSummary] = []
         self.errors: list[ErrorReport] = []
-        self._cond = threading.Condition()
-        self._entities: list[Any] = []
 
     def start(self) -> RobotClient:
         s, k = self.session, self.key
         self._pub_gait = reliable_publisher(s, k[keys.GAIT_LEAF], command=True)
         self._pub_ctl = reliable_publisher(s, k[keys.CONTROL_LEAF], urgent=True)
         self._entities += [self._pub_gait, self._pub_ctl]
-        for leaf, model, store in (
-            (keys.TRIAL_STATE_LEAF, TrialState, self.states),
-            (keys.TRIAL_SUMMARY_LEAF, TrialSummary, self.summaries),
-            (keys.ERRORS_LEAF, ErrorReport, self.errors),
-        ):
-            self._entities.append(s.declare_subscriber(k[leaf], self._store(model, store)))
+        self._subscribe(k[keys.TRIAL_STATE_LEAF], TrialState, self.states)
+        self._subscribe(k[keys.TRIAL_SUMMARY_LEAF], TrialSummary, self.summaries)
+        self._subscribe(k[keys.ERRORS_LEAF], ErrorReport, self.errors)
         return self
-
-    def close(self) -> None:
-        for ent in reversed(self._entities):
-            ent.undeclare()
-        self._entities.clear()
-
-    def __enter__(self) -> RobotClient:
-        return self.start()
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
-    def _store(self, model: Any, store: list[Any]) -> Callable[[Any], None]:
-        def handler(sample: Any) -> None:
-            try:
-                msg = model.model_validate_json(sample.payload.to_bytes())
-            except ValueError:
-                return
-            with self._cond:
-                store.append(msg)
-                self._cond.notify_all()
-
-        return handler
 
     # ---- sending ---------------------------------------------------------------------------
     def send_gait(self, command: GaitCommand) -> None:
@@ -106,26 +79,6 @@ class RobotClient:
         self.session.put(self.key[leaf], payload)
 
     # ---- waiting ---------------------------------------------------------------------------
-    def wait_for(self, predicate: Callable[[], T | None], timeout_s: float) -> T:
-        """Block until ``predicate()`` returns something other than None.
-
-        Raises:
-            ServiceUnavailableError: if it does not within ``timeout_s``.
-        """
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                got = predicate()
-                if got is not None:
-                    return got
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise ServiceUnavailableError(
-                        f"robot {self.robot_id}: no answer within {timeout_s} s. Fix: check that "
-                        "the bridge and the robot are running and share an endpoint"
-                    )
-                self._cond.wait(left)
-
     def wait_state(self, trial_id: str, state: str, timeout_s: float = 10.0) -> TrialState:
         return self.wait_for(
             lambda: next(

@@ -7,6 +7,7 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
@@ -18,6 +19,7 @@ if TYPE_CHECKING:
     import zenoh
 
 M = TypeVar("M", bound=BaseModel)
+T = TypeVar("T")
 
 log = logging.getLogger("gaitpref.robot_bridge")
 
@@ -123,3 +125,80 @@ def error_report(
         payload_excerpt=repr(payload[:200]),
         t_unix_s=time.time(),
     )
+
+
+class JsonInbox:
+    """Base of the blocking protocol clients: JSON subscriptions recorded in lists, and waiting.
+
+    Subclasses declare their publishers and call :meth:`_subscribe` in ``start()``; every
+    declared entity is undeclared by :meth:`close` (also on leaving a ``with`` block).
+
+    Args:
+        session: an open zenoh session (owned by the caller).
+        peer: what the client talks to, for the timeout message (e.g. ``robot amber3m-sim``).
+        fix: what to check when no answer comes.
+    """
+
+    def __init__(self, session: zenoh.Session, *, peer: str, fix: str) -> None:
+        self.session = session
+        self._peer = peer
+        self._fix = fix
+        self._cond = threading.Condition()
+        self._entities: list[Any] = []
+
+    def start(self) -> JsonInbox:
+        return self
+
+    def close(self) -> None:
+        for ent in reversed(self._entities):
+            ent.undeclare()
+        self._entities.clear()
+
+    def __enter__(self) -> Any:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _subscribe(
+        self,
+        key: str,
+        model: type[M],
+        store: list[M],
+        on_message: Callable[[M], None] | None = None,
+    ) -> None:
+        """Record every valid ``model`` message on ``key`` in ``store`` (invalid ones dropped)."""
+
+        def handler(sample: Any) -> None:
+            try:
+                msg = model.model_validate_json(sample.payload.to_bytes())
+            except ValueError:
+                return
+            with self._cond:
+                store.append(msg)
+                self._cond.notify_all()
+            if on_message is not None:
+                on_message(msg)
+
+        self._entities.append(self.session.declare_subscriber(key, handler))
+
+    def wait_for(self, predicate: Callable[[], T | None], timeout_s: float) -> T:
+        """Block until ``predicate()`` returns something other than None.
+
+        Raises:
+            ServiceUnavailableError: if it does not within ``timeout_s``.
+        """
+        from shared.errors import ServiceUnavailableError
+
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                got = predicate()
+                if got is not None:
+                    return got
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ServiceUnavailableError(
+                        f"{self._peer}: no answer within {timeout_s:g} s. Fix: {self._fix}"
+                    )
+                self._cond.wait(left)
