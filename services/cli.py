@@ -35,7 +35,15 @@ app = typer.Typer(
 )
 
 
+_registered = False
+
+
 def _register() -> None:
+    """Add every service's commands to :data:`app` (once per process)."""
+    global _registered
+    if _registered:
+        return
+    _registered = True
     from services.optimizer_worker import commands as optimizer_commands
 
     optimizer_commands.register(app)
@@ -55,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     stderr = Console(stderr=True)
     _register()
     try:
-        app(args=argv, standalone_mode=False)
+        # without standalone mode, click returns a command's exit code instead of exiting
+        rv = app(args=argv, standalone_mode=False)
     except InputError as exc:
         stderr.print(f"[bold red]error:[/] {exc}")
         return ExitStatus.BAD_INPUT
@@ -76,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
             exc.show(file=sys.stderr)
             return ExitStatus.BAD_INPUT
         raise
+    if isinstance(rv, int) and rv != 0:
+        return rv
     return ExitStatus.SUCCESS
 
 

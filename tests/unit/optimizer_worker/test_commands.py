@@ -5,11 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-import typer
-from typer.testing import CliRunner
 
 from services.cli import main
-from services.optimizer_worker.commands import EXIT_SOLVE_FAILED, register
+from services.optimizer_worker.commands import EXIT_SOLVE_FAILED
 
 ARGS = [
     "solve", "--velocity", "0.44", "--clearance-tau", "0.54", "--clearance", "0.076",
@@ -41,13 +39,7 @@ def test_solve_out_of_bounds_is_bad_input(capsys: pytest.CaptureFixture[str]) ->
     assert "step_length_m" in capsys.readouterr().err
 
 
-def test_solve_failure_exits_3() -> None:
-    # An iteration limit far too small to converge. Run through the command's own Typer app:
-    # services.cli.main (the lead's) currently drops the exit code click returns in
-    # standalone_mode=False.
-    app = typer.Typer()
-    register(app)
-    app.command("noop")(lambda: None)  # a second command keeps "solve" a subcommand
-    result = CliRunner().invoke(app, ["solve", "--max-iter", "3"])
-    assert result.exit_code == EXIT_SOLVE_FAILED == 3
-    assert "solve failed" in result.stderr
+def test_solve_failure_exits_3(capsys: pytest.CaptureFixture[str]) -> None:
+    # An iteration limit far too small to converge: the console script's exit status says so.
+    assert main(["solve", "--max-iter", "3"]) == EXIT_SOLVE_FAILED == 3
+    assert "solve failed" in capsys.readouterr().err
