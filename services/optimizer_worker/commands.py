@@ -38,6 +38,11 @@ def _summary(result: GaitResult, console: Console) -> None:
     table.add_row(escape("peak |u| [N m]"), "", f"{result.peak_torque_nm:.2f}")
     table.add_row(escape("min normal force [N]"), "", f"{result.min_normal_force_n:.2f}")
     table.add_row(escape("max friction ratio [-]"), "", f"{result.max_friction_ratio:.3f}")
+    if result.stability is not None:
+        st = result.stability
+        lam = "n/a" if st.max_abs_eigenvalue is None else f"{st.max_abs_eigenvalue:.3f}"
+        verdict = "stable" if st.stable else "UNSTABLE"
+        table.add_row(escape("Poincare max |lambda|"), "< 1", f"{lam} ({verdict})")
     table.add_row("IPOPT status", "", result.status)
     table.add_row("iterations", "", str(result.iterations))
     table.add_row(escape("wall time [s]"), "", f"{result.wall_time_s:.3f}")

@@ -53,6 +53,7 @@ from shared.schemas.gait import (
     GaitResult,
     GaitTrajectory,
     SolverOptions,
+    Stability,
     WarmStart,
 )
 
@@ -267,7 +268,11 @@ class GaitSolver:
                 sol = _chain(sol, retry, note)
         else:
             sol = self._cold_solve(a, p, progress)
-        return self._result(a, p, sol, warm_started=warm_start is not None)
+        result = self._result(a, p, sol, warm_started=warm_start is not None)
+        if result.success and self.options.poincare_stability:
+            stability = gait_stability(result, self.params, epsilon=self.options.epsilon)
+            result = result.model_copy(update={"stability": stability})
+        return result
 
     def _cold_solve(
         self, a: np.ndarray, p: np.ndarray, progress: ProgressCallback | None
@@ -481,3 +486,29 @@ def solve_gait(
         )
     result = solver.solve(request.action, warm_start=warm_start, progress=progress)
     return result.model_copy(update={"request_id": request.request_id})
+
+
+def gait_stability(result: GaitResult, params: AmberParams, *, epsilon: float) -> Stability:
+    """Poincare-map stability of a solved gait, by forward simulation (independent of the NLP).
+
+    The one-step return map of the closed-loop hybrid system (exact input-output linearization
+    with gain ``epsilon`` [1/s], touchdown event, impact map; :mod:`.simulate`) is linearized
+    by forward differences at the optimizer's post-impact state ``x0``; ``stable`` is
+    ``max |lambda| < 1``. Costs about one second (eleven simulated steps).
+    """
+    from services.optimizer_worker import simulate as sim
+    from services.optimizer_worker.verify import stability_of
+
+    t0 = time.perf_counter()
+    ctrl = sim.BezierController(
+        sim.PinnedBiped(params), result.alpha, result.theta_plus, result.theta_minus,
+        epsilon=epsilon,
+    )
+    try:
+        st = stability_of(ctrl, result.x0, nominal_step_time_s=result.step_time_s, central=False)
+    except (InputError, np.linalg.LinAlgError) as exc:  # a perturbed step fell
+        return Stability(
+            eigenvalues_abs=[], max_abs_eigenvalue=None, stable=False,
+            wall_time_s=time.perf_counter() - t0, message=f"return map failed: {exc}",
+        )
+    return st.model_copy(update={"wall_time_s": time.perf_counter() - t0})

@@ -43,6 +43,9 @@ class SolverOptions(BaseModel):
     step_time_bounds_s: tuple[float, float] = (0.3, 1.4)
     min_normal_force_n: Annotated[float, Field(ge=0)] = 10.0
     print_level: Annotated[int, Field(ge=0, le=12)] = 0
+    #: Linearize the closed-loop Poincare map of every solved gait (forward simulation, ~1 s)
+    #: and report it in ``GaitResult.stability``; a gait with max |lambda| >= 1 is unstable.
+    poincare_stability: bool = True
 
     def options_hash(self) -> str:
         """Stable hash of every option that changes the solution (print level excluded)."""
@@ -102,8 +105,11 @@ class Stability(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     eigenvalues_abs: list[float]
-    max_abs_eigenvalue: float
+    #: None when the return map could not be linearized (a perturbed step fell).
+    max_abs_eigenvalue: float | None
     stable: bool
+    wall_time_s: float = 0.0
+    message: str = ""
 
 
 class GaitTrajectory(BaseModel):

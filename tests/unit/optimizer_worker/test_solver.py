@@ -153,3 +153,14 @@ def test_wall_time_budget_covers_every_attempt(astar_result) -> None:  # type: i
         assert r.status in ("User_Requested_Stop", "Maximum_WallTime_Exceeded")
         assert r.wall_time_s < budget + 0.5
         assert r.trajectory is not None and len(r.trajectory.q) == 31
+
+
+def test_solved_gait_reports_its_poincare_stability(astar_result) -> None:  # type: ignore[no-untyped-def]
+    # The optimizer's a* gait is stable in closed loop: the same range as the paper's released
+    # gaits (leading eigenvalue 0.61-0.84 in an independent simulator).
+    st = astar_result.stability
+    assert st is not None and st.stable
+    assert st.max_abs_eigenvalue is not None and 0.6 < st.max_abs_eigenvalue < 0.9
+    assert st.max_abs_eigenvalue == max(st.eigenvalues_abs)
+    assert len(st.eigenvalues_abs) == 10
+
