@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from services.learner.experiment import EventCallback, ExperimentService
 from services.learner.experiment_settings import ExperimentSettings
-from services.robot_bridge.transport import JsonInbox, reliable_publisher
+from services.robot_bridge.transport import JsonInbox, reliable_publisher, undeclare_all
 from shared import keys
 from shared.schemas.experiment import (
     ExperimentError,
@@ -70,9 +70,7 @@ class ExperimentNode:
 
     def close(self) -> None:
         self.service._on_state = None
-        for ent in reversed(self._entities):
-            ent.undeclare()
-        self._entities.clear()
+        undeclare_all(self._entities)
 
     def __enter__(self) -> ExperimentNode:
         return self.start()

@@ -331,6 +331,9 @@ class GaitSolver:
         wall = time.perf_counter() - t0
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
+        if status == "User_Requested_Stop":
+            # the only stop the callback requests is the solve's wall-time deadline
+            status = "Maximum_WallTime_Exceeded"
         return _Solution(
             x=np.asarray(out["x"]).ravel(),
             lam_g=np.asarray(out["lam_g"]).ravel(),
@@ -437,8 +440,7 @@ _MESSAGES = {
     "Solve_Succeeded": "optimal solution found",
     "Solved_To_Acceptable_Level": "stopped at IPOPT's acceptable level (not optimal)",
     "Maximum_Iterations_Exceeded": "iteration limit reached before convergence",
-    "Maximum_WallTime_Exceeded": "wall-time limit reached before convergence",
-    "User_Requested_Stop": "the solve's wall-time budget (max_wall_time_s) ran out",
+    "Maximum_WallTime_Exceeded": "the solve's wall-time budget (max_wall_time_s) ran out",
     "Infeasible_Problem_Detected": "the constraints appear locally infeasible for this action",
     "Restoration_Failed": "IPOPT's feasibility restoration failed",
 }

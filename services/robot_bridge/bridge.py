@@ -30,6 +30,7 @@ from services.robot_bridge.transport import (
     error_report,
     parse_json,
     reliable_publisher,
+    undeclare_all,
 )
 from shared import keys
 from shared.errors import InputError
@@ -152,9 +153,7 @@ class Bridge:
         self._closed.set()
         if self._watchdog is not None:
             self._watchdog.join(timeout=2.0)
-        for ent in reversed(self._entities):
-            ent.undeclare()
-        self._entities.clear()
+        undeclare_all(self._entities)
 
     def __enter__(self) -> Bridge:
         return self.start()

@@ -25,6 +25,7 @@ from services.robot_bridge.transport import (
     parse_json,
     reliable_publisher,
     telemetry_publisher,
+    undeclare_all,
 )
 from shared import keys
 from shared.errors import GaitprefError
@@ -163,9 +164,7 @@ class SimRobot:
         self._estop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
-        for ent in reversed(self._entities):
-            ent.undeclare()
-        self._entities.clear()
+        undeclare_all(self._entities)
 
     def __enter__(self) -> SimRobot:
         return self.start()

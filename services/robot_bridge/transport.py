@@ -127,6 +127,28 @@ def error_report(
     )
 
 
+def undeclare_all(entities: list[Any], *, timeout_s: float = 2.0) -> None:
+    """Undeclare zenoh entities in reverse order of declaration and clear the list.
+
+    A publisher still inside a ``put`` on another thread (a callback, a watchdog) is borrowed:
+    zenoh-python raises ``RuntimeError("Already borrowed")``. Such an entity is retried until the
+    other thread lets go, at most ``timeout_s``; one still held after that is left for the
+    session's own close, which releases everything it declared.
+    """
+    deadline = time.monotonic() + timeout_s
+    for ent in reversed(entities):
+        while True:
+            try:
+                ent.undeclare()
+                break
+            except RuntimeError as exc:
+                if "borrow" not in str(exc) or time.monotonic() > deadline:
+                    log.warning("could not undeclare %r: %s", ent, exc)
+                    break
+                time.sleep(0.005)
+    entities.clear()
+
+
 class JsonInbox:
     """Base of the blocking protocol clients: JSON subscriptions recorded in lists, and waiting.
 
@@ -150,9 +172,7 @@ class JsonInbox:
         return self
 
     def close(self) -> None:
-        for ent in reversed(self._entities):
-            ent.undeclare()
-        self._entities.clear()
+        undeclare_all(self._entities)
 
     def __enter__(self) -> Any:
         return self.start()

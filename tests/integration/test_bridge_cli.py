@@ -69,9 +69,9 @@ def test_bridge_sim_robot_and_robot_trial_commands(tmp_path: Path) -> None:
         summary = json.loads(trial.stdout)
         assert summary["schema_name"] == "gaitpref.trial_summary"
         assert summary["walked"] and summary["steps_taken"] == 3 and summary["frames_lost"] == 0
-        for p in procs:
+        # clients leave before their router: the robot first, then the bridge
+        for p in reversed(procs):
             p.send_signal(signal.SIGTERM)
-        for p in procs:
             assert p.wait(timeout=15) == 0
     finally:
         for p in procs:

@@ -150,7 +150,7 @@ def test_wall_time_budget_covers_every_attempt(astar_result) -> None:  # type: i
     for warm in (None, astar_result.warm_start):
         r = short.solve(hard, warm_start=warm)
         assert not r.success
-        assert r.status in ("User_Requested_Stop", "Maximum_WallTime_Exceeded")
+        assert r.status == "Maximum_WallTime_Exceeded"
         assert r.wall_time_s < budget + 0.5
         assert r.trajectory is not None and len(r.trajectory.q) == 31
 
