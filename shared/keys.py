@@ -64,17 +64,23 @@ def robot_key(robot_id: str, leaf: str) -> str:
     Raises:
         InputError: if ``robot_id`` is not a single plain chunk or ``leaf`` is unknown.
     """
+    return _key(
+        ROBOTS_PREFIX, "robot_id", robot_id, leaf, ROBOT_LEAVES,
+        "use letters, digits, '-' or '_' (e.g. 'amber3m-sim')",
+    )
+
+
+def _key(
+    prefix: str, field: str, chunk: str, leaf: str, leaves: tuple[str, ...], fix: str
+) -> str:
+    """``<prefix>/<chunk>/<leaf>``, or :class:`InputError` naming ``field`` or ``leaf``."""
     from shared.errors import InputError
 
-    if not robot_id or any(ch in robot_id for ch in "/*$?# "):
-        raise InputError(
-            "robot_id",
-            f"{robot_id!r} is not a single key-expression chunk",
-            "use letters, digits, '-' or '_' (e.g. 'amber3m-sim')",
-        )
-    if leaf not in ROBOT_LEAVES:
-        raise InputError("leaf", f"{leaf!r} is unknown", f"use one of {ROBOT_LEAVES}")
-    return f"{ROBOTS_PREFIX}/{robot_id}/{leaf}"
+    if not chunk or any(ch in chunk for ch in "/*$?# "):
+        raise InputError(field, f"{chunk!r} is not a single key-expression chunk", fix)
+    if leaf not in leaves:
+        raise InputError("leaf", f"{leaf!r} is unknown", f"use one of {leaves}")
+    return f"{prefix}/{chunk}/{leaf}"
 
 
 # ---- zenoh + Redis: preference experiments (services/learner/experiment*.py, schemas in
@@ -110,14 +116,7 @@ def experiment_key(experiment_id: str, leaf: str) -> str:
     Raises:
         InputError: if ``experiment_id`` is not a single plain chunk or ``leaf`` is unknown.
     """
-    from shared.errors import InputError
-
-    if not experiment_id or any(ch in experiment_id for ch in "/*$?# "):
-        raise InputError(
-            "experiment_id",
-            f"{experiment_id!r} is not a single key-expression chunk",
-            "use letters, digits, '.', '-' or '_' (e.g. 'amber-2026-01')",
-        )
-    if leaf not in EXPERIMENT_LEAVES:
-        raise InputError("leaf", f"{leaf!r} is unknown", f"use one of {EXPERIMENT_LEAVES}")
-    return f"{EXPERIMENTS_PREFIX}/{experiment_id}/{leaf}"
+    return _key(
+        EXPERIMENTS_PREFIX, "experiment_id", experiment_id, leaf, EXPERIMENT_LEAVES,
+        "use letters, digits, '.', '-' or '_' (e.g. 'amber-2026-01')",
+    )

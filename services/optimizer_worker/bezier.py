@@ -25,26 +25,27 @@ def bernstein(tau: Any, degree: int = DEGREE) -> list[Any]:
     return [comb(degree, k) * tau**k * (1 - tau) ** (degree - k) for k in range(degree + 1)]
 
 
-def bernstein_d1(tau: Any, degree: int = DEGREE) -> list[Any]:
-    """``d b_k / d tau`` of :func:`bernstein` (length ``degree + 1``)."""
-    lower = bernstein(tau, degree - 1)
+def _differentiate(lower: list[Any], degree: int) -> list[Any]:
+    """``d/dtau`` of a degree-``degree`` Bernstein combination, from the degree-1-lower terms.
+
+    ``b_k^M' = M (b_{k-1}^{M-1} - b_k^{M-1})`` applied termwise to ``lower`` (length ``degree``).
+    """
     out = []
     for k in range(degree + 1):
         left = lower[k - 1] if k >= 1 else 0
         right = lower[k] if k <= degree - 1 else 0
         out.append(degree * (left - right))
     return out
+
+
+def bernstein_d1(tau: Any, degree: int = DEGREE) -> list[Any]:
+    """``d b_k / d tau`` of :func:`bernstein` (length ``degree + 1``)."""
+    return _differentiate(bernstein(tau, degree - 1), degree)
 
 
 def bernstein_d2(tau: Any, degree: int = DEGREE) -> list[Any]:
     """``d^2 b_k / d tau^2`` of :func:`bernstein` (length ``degree + 1``)."""
-    lower = bernstein_d1(tau, degree - 1)
-    out = []
-    for k in range(degree + 1):
-        left = lower[k - 1] if k >= 1 else 0
-        right = lower[k] if k <= degree - 1 else 0
-        out.append(degree * (left - right))
-    return out
+    return _differentiate(bernstein_d1(tau, degree - 1), degree)
 
 
 def _combine(alpha: Any, basis: list[Any]) -> Any:

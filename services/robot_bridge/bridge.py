@@ -388,12 +388,10 @@ def _payload(sample: Any) -> bytes:
 
 def run(*, settings: BridgeSettings, stop: threading.Event | None = None) -> None:
     """Open a session and run the bridge until ``stop`` is set (or SIGTERM / Ctrl-C)."""
-    from services.robot_bridge.transport import open_session, stop_on_signals
+    from services.robot_bridge.transport import serve
 
-    stop = stop or threading.Event()
-    stop_on_signals(stop)
-    with open_session(settings.zenoh) as session, Bridge(session, settings):
-        stop.wait()
+    serve(settings.zenoh, lambda session: Bridge(session, settings), stop=stop)
+
 
 def main() -> None:
     """``python -m services.robot_bridge.bridge``: settings from the environment."""

@@ -16,6 +16,11 @@ from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
 from services.robot_bridge.sim_core import SimOptions
 
 
+def _given(**options: Any) -> dict[str, Any]:
+    """The command-line options the user gave (not None, not an empty list): settings overrides."""
+    return {k: v for k, v in options.items() if v is not None and v != []}
+
+
 def _logging(verbose: bool) -> None:
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
@@ -42,17 +47,10 @@ def bridge(
     """Run the robot bridge: relays gaits and trial control, summarizes trials, enforces safety."""
     from services.robot_bridge.bridge import run
 
-    overrides: dict[str, Any] = {}
-    if robot_id is not None:
-        overrides["robot_id"] = robot_id
-    if listen:
-        overrides["listen"] = listen
-    if connect:
-        overrides["connect"] = connect
-    if watchdog_s is not None:
-        overrides["watchdog_timeout_s"] = watchdog_s
-    if model_id is not None:
-        overrides["robot_model_id"] = model_id
+    overrides = _given(
+        robot_id=robot_id, listen=listen, connect=connect, watchdog_timeout_s=watchdog_s,
+        robot_model_id=model_id,
+    )
     _logging(verbose)
     run(settings=BridgeSettings(**overrides))
 
@@ -78,15 +76,9 @@ def sim_robot(
     from services.robot_bridge.sim_robot import run
 
     base = SimRobotSettings()
-    overrides: dict[str, Any] = {}
-    if robot_id is not None:
-        overrides["robot_id"] = robot_id
-    if listen:
-        overrides["listen"] = listen
-    if connect:
-        overrides["connect"] = connect
-    if real_time_factor is not None:
-        overrides["real_time_factor"] = real_time_factor
+    overrides = _given(
+        robot_id=robot_id, listen=listen, connect=connect, real_time_factor=real_time_factor
+    )
     if spring_feet is not None:
         sim = base.sim.model_dump()
         sim["spring_feet"] = spring_feet

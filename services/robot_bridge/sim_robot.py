@@ -336,12 +336,10 @@ class SimRobot:
 
 def run(*, settings: SimRobotSettings, stop: threading.Event | None = None) -> None:
     """Serve as the simulated robot until ``stop`` is set (or SIGTERM / Ctrl-C)."""
-    from services.robot_bridge.transport import open_session, stop_on_signals
+    from services.robot_bridge.transport import serve
 
-    stop = stop or threading.Event()
-    stop_on_signals(stop)
-    with open_session(settings.zenoh) as session, SimRobot(session, settings):
-        stop.wait()
+    serve(settings.zenoh, lambda session: SimRobot(session, settings), stop=stop)
+
 
 def main() -> None:
     """``python -m services.robot_bridge.sim_robot``: settings from the environment."""

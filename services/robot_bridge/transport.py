@@ -149,6 +149,20 @@ def undeclare_all(entities: list[Any], *, timeout_s: float = 2.0) -> None:
     entities.clear()
 
 
+
+def serve(
+    settings: ZenohSettings,
+    node: Callable[[zenoh.Session], Any],
+    *,
+    stop: threading.Event | None = None,
+) -> None:
+    """Open a session, run ``node(session)`` (a context manager) until ``stop`` or SIGTERM."""
+    stop = stop or threading.Event()
+    stop_on_signals(stop)
+    with open_session(settings) as session, node(session):
+        stop.wait()
+
+
 class JsonInbox:
     """Base of the blocking protocol clients: JSON subscriptions recorded in lists, and waiting.
 
