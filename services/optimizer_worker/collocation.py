@@ -94,7 +94,7 @@ import casadi as ca
 import numpy as np
 import numpy.typing as npt
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from services.optimizer_worker.dynamics import AmberDynamics, build_dynamics
 from shared.robot_model import NQ, NU, NV, AmberParams
 

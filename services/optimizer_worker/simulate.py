@@ -54,7 +54,7 @@ import numpy.typing as npt
 import pinocchio as pin
 from scipy.integrate import solve_ivp
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from services.optimizer_worker.impact import impact_map
 from shared.errors import InputError
 from shared.robot_model import (

@@ -37,7 +37,7 @@ import numpy.typing as npt
 import pinocchio as pin
 from pydantic import BaseModel, ConfigDict
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from services.optimizer_worker import simulate as sim
 from services.optimizer_worker.impact import impact_map
 from shared.errors import InputError, ModelMismatchError

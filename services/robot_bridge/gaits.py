@@ -1,7 +1,7 @@
 """Gait commands from the paper's released gaits (ICRA 2021 ``icra2021/amber_*.json``).
 
 The released data store the Bezier matrix in the paper's output order (RK, RH, LH, LK); it is
-reordered with :func:`services.optimizer_worker.bezier.paper_to_project_alpha`. The phase range
+reordered with :func:`shared.bezier.paper_to_project_alpha`. The phase range
 is ``theta_plus = PHIP0``, ``theta_minus = PHIPF``, and ``x0`` is used as stored.
 """
 
@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from shared.errors import InputError
 from shared.robot_model import AmberParams
 from shared.schemas.bridge import ControllerGains, GaitCommand, Perturbation

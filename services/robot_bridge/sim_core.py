@@ -32,7 +32,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.linalg.lapack import dgesv as _dgesv
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from shared.errors import InputError
 from shared.robot_model import (
     ACTUATED,
@@ -166,7 +166,7 @@ class _Kin:
 def bezier_power_coefficients(alpha: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Monomial coefficients of ``y_d``, ``y_d'`` and ``y_d''`` (each ``(4, 6)``, ``tau^0..5``).
 
-    Built from :mod:`services.optimizer_worker.bezier` by interpolation at 6 nodes (exact for
+    Built from :mod:`shared.bezier` by interpolation at 6 nodes (exact for
     degree-5 polynomials), so a control step costs one power vector and three mat-vecs.
     """
     nodes = np.linspace(0.0, 1.0, bezier.DEGREE + 1)

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from shared.robot_model import (
     ACTUATED,
     BASE_X,

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from services.optimizer_worker import collocation as col
 from shared.robot_model import AmberParams
 

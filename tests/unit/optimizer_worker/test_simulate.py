@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from services.optimizer_worker import simulate as sim
 from shared.errors import InputError
 from shared.robot_model import ACTUATED, NQ, NU, NV, AmberParams

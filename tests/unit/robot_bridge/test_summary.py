@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from services.robot_bridge.gaits import command_from_released
 from services.robot_bridge.sim_core import AmberSim
 from services.robot_bridge.sim_robot import frames_to_batch

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.optimizer_worker import bezier
+from shared import bezier
 from shared.robot_model import NQ, AmberParams, swap_legs
 
 REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "icra2021"
