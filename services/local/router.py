@@ -1,0 +1,202 @@
+"""``gaitpref router``: the zenoh router every gaitpref session joins, and its health check.
+
+It replaces the ``eclipse/zenoh`` router image with a session of the project's own zenoh
+(``eclipse-zenoh``, pinned in ``requirements.lock``) in *router* mode, so every image of the
+deployment is built locally. Endpoints are explicit and multicast scouting is off
+(:class:`shared.zenoh_settings.ZenohSettings`); a zenoh JSON5 configuration file
+(``config_path``, e.g. ``deploy/zenoh/router.json5``) is the place of what the settings do not
+model (access control, authentication, TLS), and the settings override its mode, endpoints and
+scouting.
+
+``gaitpref router --check`` is the health check of a deployment: it opens a client session
+against the router within ``timeout_s`` (the router's check) and, with ``--alive bridge`` or
+``--alive robot``, also requires that robot's liveliness token (the bridge's and the robot
+controller's checks).
+
+Environment: ``GAITPREF_ROUTER_*``, nested with ``__``, e.g.
+``GAITPREF_ROUTER_ZENOH__LISTEN='["tcp/0.0.0.0:7447"]'``, ``GAITPREF_ROUTER_CONFIG_PATH``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Literal, cast
+
+import typer
+from pydantic import ValidationError
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared import keys
+from shared.errors import InputError, ServiceUnavailableError
+from shared.transport import stop_on_signals
+from shared.zenoh_settings import DEFAULT_ENDPOINT, ZenohSettings, service_defaults
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger("gaitpref.router")
+
+_ROUTER_DEFAULT = ZenohSettings(mode="router", listen=[DEFAULT_ENDPOINT])
+_ALIVE_LEAVES = {"bridge": keys.ALIVE_BRIDGE_LEAF, "robot": keys.ALIVE_ROBOT_LEAF}
+
+
+class RouterSettings(BaseSettings):
+    """The zenoh router (``gaitpref router``)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="GAITPREF_ROUTER_", env_nested_delimiter="__", extra="forbid", frozen=True
+    )
+
+    zenoh: Annotated[ZenohSettings, service_defaults(_ROUTER_DEFAULT)] = _ROUTER_DEFAULT
+    #: A zenoh JSON5 configuration file applied first (ACL, authentication, TLS); ``None`` = none.
+    config_path: Path | None = None
+
+
+def router_config(settings: RouterSettings) -> zenoh.Config:
+    """The router's :class:`zenoh.Config`: ``config_path`` if given, then the zenoh settings.
+
+    Raises:
+        InputError: a mode other than router, no listen endpoint, or an unreadable config file.
+    """
+    import zenoh
+
+    zs = settings.zenoh
+    if zs.mode != "router":
+        raise InputError("zenoh.mode", f"is {zs.mode!r}", "a router runs in mode 'router'")
+    if not zs.listen:
+        raise InputError("zenoh.listen", "is empty",
+                         "give the endpoint sessions connect to, e.g. tcp/0.0.0.0:7447")
+    if settings.config_path is None:
+        cfg = zenoh.Config()
+    else:
+        try:
+            cfg = zenoh.Config.from_file(str(settings.config_path))
+        except Exception as exc:  # zenoh raises its own ZError for missing or malformed files
+            raise InputError("config_path", f"{settings.config_path}: {exc}",
+                             "pass a readable zenoh JSON5 configuration file") from None
+    cfg.insert_json5("mode", json.dumps(zs.mode))
+    cfg.insert_json5("listen/endpoints", json.dumps(zs.listen))
+    cfg.insert_json5("connect/endpoints", json.dumps(zs.connect))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(zs.multicast_scouting))
+    return cfg
+
+
+def run(*, settings: RouterSettings, stop: threading.Event | None = None) -> None:
+    """Run the router until ``stop`` is set (or SIGTERM / Ctrl-C in the main thread)."""
+    import zenoh
+
+    stop = stop or threading.Event()
+    stop_on_signals(stop)
+    with zenoh.open(router_config(settings)) as session:
+        log.info("zenoh router %s listening on %s", session.info.zid(),
+                 ", ".join(settings.zenoh.listen))
+        stop.wait()
+    log.info("zenoh router stopped")
+
+
+def check(
+    *,
+    connect: list[str],
+    alive: Literal["bridge", "robot"] | None = None,
+    robot_id: str = "amber3m-sim",
+    timeout_s: float = 3.0,
+) -> str:
+    """Open a client session against the router and, if asked, find a liveliness token.
+
+    Args:
+        connect: the router's endpoints.
+        alive: also require the liveliness token of this robot's bridge or controller.
+        robot_id: the robot of ``alive``.
+        timeout_s: bound of the connection and of the liveliness query [s].
+
+    Returns:
+        What was found, one line.
+
+    Raises:
+        ServiceUnavailableError: no router within ``timeout_s``, or no such token.
+    """
+    import zenoh
+
+    zs = ZenohSettings.client(connect)
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(zs.mode))
+    cfg.insert_json5("connect/endpoints", json.dumps(zs.connect))
+    cfg.insert_json5("connect/timeout_ms", json.dumps(int(timeout_s * 1000)))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(False))
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        raise ServiceUnavailableError(
+            f"no zenoh router at {', '.join(connect)} within {timeout_s:g} s ({exc}). Fix: start "
+            "gaitpref router there, or pass its endpoint with --connect"
+        ) from None
+    with session:
+        routers = [str(z) for z in session.info.routers_zid()]
+        found = f"router {', '.join(routers) or '?'} at {', '.join(connect)}"
+        if alive is None:
+            return found
+        key = keys.robot_key(robot_id, _ALIVE_LEAVES[alive])
+        tokens = [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s)
+                  if r.ok is not None]
+    if not tokens:
+        raise ServiceUnavailableError(
+            f"{found}: no liveliness token {key}. Fix: check that gaitpref "
+            f"{'bridge' if alive == 'bridge' else 'sim-robot (or the robot controller)'} runs "
+            f"for robot {robot_id} and connects to this router"
+        )
+    return f"{found}: {tokens[0]} alive"
+
+
+def router(
+    listen: Annotated[
+        list[str] | None,
+        typer.Option("--listen", help="endpoint to listen on (repeat), e.g. tcp/0.0.0.0:7447"),
+    ] = None,
+    config_path: Annotated[
+        Path | None, typer.Option("--config", help="zenoh JSON5 config (ACL, auth, TLS)")
+    ] = None,
+    check_only: Annotated[
+        bool, typer.Option("--check", help="health check: open a client session, then exit")
+    ] = False,
+    connect: Annotated[
+        list[str] | None, typer.Option("--connect", help="--check: the router's endpoint")
+    ] = None,
+    alive: Annotated[
+        str | None,
+        typer.Option("--alive", help="--check: also require the bridge's or robot's token"),
+    ] = None,
+    robot_id: Annotated[str, typer.Option("--robot-id", help="--check: robot of --alive")] = (
+        "amber3m-sim"
+    ),
+    timeout_s: Annotated[float, typer.Option("--timeout-s", min=0.1)] = 3.0,
+) -> None:
+    """Run the zenoh router every gaitpref session joins (until SIGTERM), or check it."""
+    if check_only:
+        if alive is not None and alive not in _ALIVE_LEAVES:
+            raise InputError("--alive", f"is {alive!r}", "pass bridge or robot")
+        typer.echo(check(connect=connect or [DEFAULT_ENDPOINT],
+                         alive=cast(Literal["bridge", "robot"] | None, alive),
+                         robot_id=robot_id, timeout_s=timeout_s))
+        return
+    overrides: dict[str, object] = {}
+    if listen:
+        overrides["zenoh"] = {"listen": listen}
+    if config_path is not None:
+        overrides["config_path"] = config_path
+    try:
+        settings = RouterSettings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err.get("loc", ())) or "settings"
+        raise InputError(field, str(err.get("msg")), "see gaitpref router --help") from None
+    logging.basicConfig(level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    run(settings=settings)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``gaitpref router`` to the project's CLI."""
+    app.command("router")(router)
