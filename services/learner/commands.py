@@ -1,4 +1,4 @@
-"""``gaitpref experiment run|show|schemas``, ``gaitpref prefer`` and ``gaitpref demo``.
+"""``gaitpref experiment run|show|schemas`` and ``gaitpref prefer``.
 
 * ``gaitpref experiment run --id EXP``: the experiment service (learner, solves on the workers,
   trials through the robot bridge, preferences over zenoh, everything stored in Redis; run it
@@ -6,12 +6,14 @@
 * ``gaitpref prefer --experiment EXP --iteration I --winner A|B|none``: the operator's client,
   publishes one preference and waits for the service's acknowledgement;
 * ``gaitpref experiment show --id EXP``: the stored record (iterations, preferences, a*);
-* ``gaitpref experiment schemas``: the key expressions and JSON schemas of the protocol;
-* ``gaitpref demo``: the whole loop embedded (its own redis-server, one worker, bridge,
-  simulated robot and operator), printing each iteration and a*.
+* ``gaitpref experiment schemas``: the key expressions and JSON schemas of the protocol.
 
-Options also come from the environment (``GAITPREF_EXPERIMENT_*``, see
-:class:`services.learner.experiment_settings.ExperimentSettings`); the flags override it.
+``gaitpref demo`` (the whole loop embedded) is a composition root: :mod:`services.local.demo`.
+
+Options also come from the environment (``GAITPREF_EXPERIMENT_*``, zenoh endpoints as
+``GAITPREF_EXPERIMENT_ZENOH__CONNECT``, see
+:class:`services.learner.experiment_settings.ExperimentSettings`); the flags override it, and
+the client commands (``show``, ``prefer``) take their defaults from the same settings.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from typing import Annotated, Any
 
 import typer
 
+from shared.cli import build_settings
 from shared.errors import InputError
 
 experiment_app = typer.Typer(
@@ -80,8 +83,8 @@ def experiment_run(
         if value is not None:
             overrides[name] = value
     if connect:
-        overrides["connect"] = connect
-    settings = _settings(ExperimentSettings, overrides)
+        overrides["zenoh"] = {"connect": connect}
+    settings = build_settings(ExperimentSettings, overrides)
     _logging(verbose)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -95,26 +98,21 @@ def experiment_run(
     )
 
 
-def _settings(cls: Any, overrides: dict[str, Any]) -> Any:
-    from pydantic import ValidationError
-
-    try:
-        return cls(**overrides)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err.get("loc", ())) or "settings"
-        raise InputError(field, str(err.get("msg")), "see gaitpref experiment run --help") from None
-
-
 @experiment_app.command("show")
 def experiment_show(
     experiment_id: Annotated[str, typer.Option("--id", help="experiment id")],
-    redis_url: Annotated[str, typer.Option("--redis")] = "redis://127.0.0.1:6379/0",
+    redis_url: Annotated[
+        str | None,
+        typer.Option("--redis", help="Redis of the records (default: the experiment settings')"),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="the whole record as JSON")] = False,
 ) -> None:
     """Print a stored experiment: each iteration's gaits, trials, preference and a*."""
+    from services.learner.experiment_settings import ExperimentSettings
     from services.learner.experiment_store import ExperimentStore
 
+    if redis_url is None:
+        redis_url = build_settings(ExperimentSettings).redis.url
     record = ExperimentStore.from_url(redis_url).load(experiment_id)
     if record is None:
         raise InputError("--id", f"no experiment {experiment_id!r} in {redis_url}",
@@ -165,15 +163,21 @@ def prefer(
     reason: Annotated[str, typer.Option("--reason", help="why (kept with the record)")] = "",
     operator: Annotated[str, typer.Option("--operator", help="who answers")] = "",
     connect: Annotated[
-        list[str] | None, typer.Option("--connect", help="zenoh endpoint (repeat)")
+        list[str] | None,
+        typer.Option("--connect", help="zenoh endpoint (repeat; default: the experiment "
+                     "settings')"),
     ] = None,
     timeout_s: Annotated[float, typer.Option("--timeout-s", min=0.1)] = 10.0,
+    wait_s: Annotated[
+        float, typer.Option("--wait-s", min=0.0,
+                            help="first wait this long for the prompt of --iteration")
+    ] = 0.0,
 ) -> None:
     """Send one preference to a running experiment and wait for its acknowledgement."""
     from services.learner.experiment_node import ExperimentClient
-    from services.robot_bridge.settings import ZenohSettings
-    from services.robot_bridge.transport import open_session
+    from services.learner.experiment_settings import ExperimentSettings
     from shared.schemas.experiment import Preference
+    from shared.transport import open_session
 
     w = winner.strip().upper()
     losers = [s.strip().upper() for s in loser] if loser else None
@@ -185,8 +189,12 @@ def prefer(
         if not (len(lo) == 1 and lo.isalpha()) or lo == w:
             raise InputError("--loser", f"is {lo!r}",
                              "pass a slot letter other than the winner's (A, B, ...)")
-    zs = ZenohSettings(mode="client", connect=connect or ["tcp/127.0.0.1:7447"])
+    zs = build_settings(
+        ExperimentSettings, {"zenoh": {"connect": connect}} if connect else None
+    ).zenoh
     with open_session(zs) as session, ExperimentClient(session, experiment) as client:
+        if wait_s > 0:
+            _wait_for_prompt(client, iteration, wait_s=wait_s)
         fields: dict[str, Any]
         if w == "NONE":
             fields = {"no_preference": True}
@@ -218,69 +226,41 @@ def prefer(
         raise InputError(err.field, err.problem, err.fix)
 
 
-def demo(
-    iterations: Annotated[int, typer.Option("--iterations", min=1)] = 3,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
-    trial_steps: Annotated[int, typer.Option("--trial-steps", min=1)] = 10,
-    real_time_factor: Annotated[
-        float, typer.Option("--real-time-factor", min=0.0, help="0 = as fast as possible")
-    ] = 0.0,
-    operator_delay_s: Annotated[
-        float, typer.Option("--operator-delay-s", min=0.0, help="time the operator judges [s]")
-    ] = 0.0,
-    presolve_next: Annotated[
-        bool, typer.Option("--presolve-next/--no-presolve-next",
-                           help="pre-solve the next batch of every answer while judging")
-    ] = False,
-) -> None:
-    """Run the whole loop embedded: redis-server, a worker, bridge, robot, operator."""
-    from services.learner.experiment_demo import run_demo
+def _wait_for_prompt(client: Any, iteration: int, *, wait_s: float) -> None:
+    """Block until the experiment asks for the preference of ``iteration`` (``prefer --wait-s``).
 
-    logging.basicConfig(level=logging.WARNING)
-    run_demo(iterations=iterations, random_seed=seed, trial_steps=trial_steps,
-             real_time_factor=real_time_factor, operator_delay_s=operator_delay_s,
-             presolve_next=presolve_next, echo=typer.echo)
+    Raises:
+        InputError: the experiment went past ``iteration`` without asking (told automatically,
+            fewer than two gaits walked) or ended.
+        ServiceUnavailableError: no such state within ``wait_s``.
+    """
+    def settles(s: Any) -> bool:
+        return s.iteration > iteration or s.phase in ("finished", "stopped") or (
+            s.iteration == iteration and s.phase == "awaiting_preference")
+
+    state = client.query_state(timeout_s=min(wait_s, 5.0))
+    if state is None or not settles(state):
+        state = client.wait_state(settles, timeout_s=wait_s)
+    if state.iteration != iteration or state.phase != "awaiting_preference":
+        raise InputError("--iteration", f"iteration {iteration} needs no answer: the experiment "
+                         f"is at iteration {state.iteration} ({state.phase})",
+                         "answer the iteration the experiment asks for")
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``gaitpref experiment ...``, ``gaitpref prefer`` and ``gaitpref demo``."""
+    """Add ``gaitpref experiment ...`` and ``gaitpref prefer``."""
     app.add_typer(experiment_app, name="experiment")
     app.command("prefer")(prefer)
-    app.command("demo")(demo)
 
 
-def main() -> None:
-    """``python -m services.learner.commands``: the same commands, standalone, with the
-    project's error boundary."""
-    import sys
-
-    from rich.console import Console
-
-    from shared.errors import GaitprefError, ServiceUnavailableError
+def main(argv: list[str] | None = None) -> None:
+    """``python -m services.learner.commands``: the same commands, standalone, inside the
+    project's one error boundary (:func:`shared.cli.exit_app`)."""
+    from shared.cli import exit_app
 
     cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     register(cli)
-    stderr = Console(stderr=True)
-    try:
-        cli(standalone_mode=False)
-    except InputError as exc:
-        stderr.print(f"[bold red]error:[/] {exc}")
-        sys.exit(2)
-    except ServiceUnavailableError as exc:
-        stderr.print(f"[bold red]unavailable:[/] {exc}")
-        sys.exit(4)
-    except GaitprefError as exc:
-        stderr.print(f"[bold red]error:[/] {exc}")
-        sys.exit(1)
-    except typer.Exit as exc:
-        sys.exit(int(exc.exit_code))
-    except Exception as exc:
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show(file=sys.stderr)
-            sys.exit(2)
-        raise
+    exit_app(cli, argv)
 
 
 if __name__ == "__main__":

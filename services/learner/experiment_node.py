@@ -20,7 +20,6 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from services.learner.experiment import EventCallback, ExperimentService
 from services.learner.experiment_settings import ExperimentSettings
-from services.robot_bridge.transport import JsonInbox, reliable_publisher, undeclare_all
 from shared import keys
 from shared.schemas.experiment import (
     ExperimentError,
@@ -29,6 +28,7 @@ from shared.schemas.experiment import (
     Preference,
     PreferenceAck,
 )
+from shared.transport import JsonInbox, reliable_publisher, undeclare_all
 
 if TYPE_CHECKING:
     import zenoh
@@ -120,11 +120,11 @@ def run(
     """
     from services.learner.experiment_adapters import CelerySolveClient
     from services.learner.experiment_store import ExperimentStore
-    from services.robot_bridge.client import RobotClient
-    from services.robot_bridge.transport import open_session
+    from shared.robot_client import RobotClient
+    from shared.transport import open_session
 
-    store = ExperimentStore.from_url(settings.redis_url)
-    solver = CelerySolveClient(settings.worker_settings())
+    store = ExperimentStore.from_settings(settings.redis)
+    solver = CelerySolveClient(settings.optimizer)
     with open_session(settings.zenoh) as session, \
             RobotClient(session, settings.robot_id) as robot:
         service = ExperimentService(

@@ -10,11 +10,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from shared.cli import WorkFailedError
 from shared.errors import InputError
 from shared.schemas.gait import GaitRequest, GaitResult, SolverOptions
-
-#: Exit status of a solve that did not converge (``services.cli.ExitStatus.SOLVE_FAILED``).
-EXIT_SOLVE_FAILED = 3
 
 
 def _summary(result: GaitResult, console: Console) -> None:
@@ -100,8 +98,5 @@ def register(app: typer.Typer) -> None:
             typer.echo(result.model_dump_json())
         else:
             _summary(result, Console())
-        if not result.success:
-            Console(stderr=True).print(
-                f"[bold red]solve failed:[/] {result.status}: {result.message}"
-            )
-            raise typer.Exit(EXIT_SOLVE_FAILED)
+        if not result.success:  # exit status FAILED (shared.cli.ExitStatus)
+            raise WorkFailedError(f"the solve did not converge: {result.status}: {result.message}")

@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from services.optimizer_worker.settings import WorkerSettings
+from shared.cli import build_settings
 from shared.keys import SOLVE_QUEUE
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -69,18 +70,12 @@ def worker(
     """Start an optimizer worker: solves gaits from the queue until stopped (Ctrl-C)."""
     if any(os.environ.get(var) != "1" for var in _THREAD_VARS):
         # BLAS libraries read their thread count when first loaded, and the CLI may have loaded
-        # them already: start afresh with one thread each, inherited by every pool process.
+        # them already: set one thread each (inherited by every pool process) and, when this
+        # process was started for this command, start it afresh with its own command line, so
+        # it runs again through the same entry point and error boundary.
         os.environ.update({var: "1" for var in _THREAD_VARS})
-        argv = [sys.executable, "-m", "services.optimizer_worker.worker_commands", "worker"]
-        for flag, value in (
-            ("--concurrency", concurrency),
-            ("--broker", broker),
-            ("--result-backend", result_backend),
-            ("--hostname", hostname),
-        ):
-            if value is not None:
-                argv += [flag, str(value)]
-        os.execv(sys.executable, argv)
+        if sys.argv[1:2] == ["worker"]:
+            os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
     overrides: dict[str, Any] = {}
     if concurrency is not None:
         overrides["concurrency"] = concurrency
@@ -88,7 +83,7 @@ def worker(
         overrides["broker_url"] = broker
     if result_backend is not None:
         overrides["result_backend_url"] = result_backend
-    settings = WorkerSettings(**overrides)
+    settings = build_settings(WorkerSettings, overrides)
     run(settings=settings, hostname=hostname)
 
 
@@ -97,8 +92,11 @@ def register(app: typer.Typer) -> None:
     app.command("worker")(worker)
 
 
-def main() -> None:
-    """``python -m services.optimizer_worker.worker_commands``: the same command, standalone."""
+def main(argv: list[str] | None = None) -> None:
+    """``python -m services.optimizer_worker.worker_commands``: the same command, standalone,
+    inside the project's one error boundary (:func:`shared.cli.exit_app`)."""
+    from shared.cli import exit_app
+
     cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     register(cli)
 
@@ -106,7 +104,7 @@ def main() -> None:
     def _root() -> None:
         """gaitpref optimizer worker."""
 
-    cli()
+    exit_app(cli, argv)
 
 
 if __name__ == "__main__":

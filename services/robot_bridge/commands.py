@@ -1,7 +1,8 @@
 """``gaitpref bridge``, ``sim-robot``, ``robot-trial`` and ``bridge-schemas``.
 
 Every option also comes from the environment (``GAITPREF_BRIDGE_*`` and
-``GAITPREF_BRIDGE_SIM_*``, see :mod:`services.robot_bridge.settings`); the flags override it.
+``GAITPREF_BRIDGE_SIM_*``, zenoh endpoints as ``GAITPREF_BRIDGE_ZENOH__LISTEN`` ..., see
+:mod:`services.robot_bridge.settings`); the flags override it.
 """
 
 from __future__ import annotations
@@ -13,12 +14,18 @@ from typing import Annotated, Any
 import typer
 
 from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
-from services.robot_bridge.sim_core import SimOptions
+from shared.cli import build_settings
 
 
 def _given(**options: Any) -> dict[str, Any]:
     """The command-line options the user gave (not None, not an empty list): settings overrides."""
     return {k: v for k, v in options.items() if v is not None and v != []}
+
+
+def _zenoh_given(**options: Any) -> dict[str, Any]:
+    """``{"zenoh": {...}}`` for the zenoh options the user gave (nothing if none)."""
+    given = _given(**options)
+    return {"zenoh": given} if given else {}
 
 
 def _logging(verbose: bool) -> None:
@@ -48,11 +55,12 @@ def bridge(
     from services.robot_bridge.bridge import run
 
     overrides = _given(
-        robot_id=robot_id, listen=listen, connect=connect, watchdog_timeout_s=watchdog_s,
-        robot_model_id=model_id,
+        robot_id=robot_id, watchdog_timeout_s=watchdog_s, robot_model_id=model_id,
+        **_zenoh_given(listen=listen, connect=connect),
     )
+    settings = build_settings(BridgeSettings, overrides)
     _logging(verbose)
-    run(settings=BridgeSettings(**overrides))
+    run(settings=settings)
 
 
 def sim_robot(
@@ -75,16 +83,15 @@ def sim_robot(
     """Run the simulated AMBER-3M controller (1 kHz hybrid dynamics, same protocol as hardware)."""
     from services.robot_bridge.sim_robot import run
 
-    base = SimRobotSettings()
     overrides = _given(
-        robot_id=robot_id, listen=listen, connect=connect, real_time_factor=real_time_factor
+        robot_id=robot_id, real_time_factor=real_time_factor,
+        **_zenoh_given(listen=listen, connect=connect),
     )
     if spring_feet is not None:
-        sim = base.sim.model_dump()
-        sim["spring_feet"] = spring_feet
-        overrides["sim"] = SimOptions(**sim)
+        overrides["sim"] = {"spring_feet": spring_feet}
+    settings = build_settings(SimRobotSettings, overrides)
     _logging(verbose)
-    run(settings=base.model_copy(update=overrides) if overrides else base)
+    run(settings=settings)
 
 
 def robot_trial(
@@ -95,9 +102,12 @@ def robot_trial(
     gait_result: Annotated[
         Path | None, typer.Option("--gait-result", help="a GaitResult JSON file to run")
     ] = None,
-    robot_id: Annotated[str, typer.Option("--robot-id")] = "amber3m-sim",
+    robot_id: Annotated[
+        str | None, typer.Option("--robot-id", help="default: the bridge settings' robot")
+    ] = None,
     connect: Annotated[
-        list[str] | None, typer.Option("--connect", help="bridge endpoint (repeat)")
+        list[str] | None,
+        typer.Option("--connect", help="bridge endpoint (repeat; default: the robot settings')"),
     ] = None,
     steps: Annotated[int | None, typer.Option("--steps", min=1)] = 20,
     duration_s: Annotated[float | None, typer.Option("--duration-s", min=0.001)] = None,
@@ -107,13 +117,14 @@ def robot_trial(
     """Run one trial through the bridge (as the learner would) and print its summary as JSON."""
     import time
 
-    from services.robot_bridge.client import RobotClient
-    from services.robot_bridge.gaits import command_from_released, load_released, reference_dir
-    from services.robot_bridge.settings import ZenohSettings
-    from services.robot_bridge.transport import open_session
+    from services.robot_bridge.gaits import command_from_released
+    from shared import released_gaits
+    from shared.cli import WorkFailedError
     from shared.errors import InputError
+    from shared.robot_client import RobotClient
     from shared.schemas.bridge import GaitCommand, TrialState
     from shared.schemas.gait import GaitResult
+    from shared.transport import open_session
 
     tid = trial_id or f"cli-{int(time.time() * 1000)}"
     if (released is None) == (gait_result is None):
@@ -124,8 +135,7 @@ def robot_trial(
         stem, _, index = released.partition(":")
         if not index.isdigit():
             raise InputError("--released", f"{released!r} is not FILE:INDEX", "e.g. amber_p:19")
-        root = Path(__file__).resolve().parents[2]
-        entry = load_released(reference_dir(root) / "icra2021" / f"{stem}.json", int(index))
+        entry = released_gaits.entry(stem, int(index))
         cmd = command_from_released(entry, trial_id=tid, n_steps=steps, duration_s=duration_s)
     else:
         assert gait_result is not None
@@ -133,13 +143,18 @@ def robot_trial(
         cmd = GaitCommand.from_gait_result(
             result, trial_id=tid, n_steps=steps, duration_s=duration_s
         )
-    zs = ZenohSettings(mode="client", connect=connect or ["tcp/127.0.0.1:7447"])
-    with open_session(zs) as session, RobotClient(session, robot_id) as client:
+    # a client of the bridge's router, like the robot-side controller
+    robot = build_settings(
+        SimRobotSettings, _given(robot_id=robot_id, **_zenoh_given(connect=connect))
+    )
+    if robot_id is None:
+        robot_id = build_settings(BridgeSettings).robot_id
+    with open_session(robot.zenoh) as session, RobotClient(session, robot_id) as client:
         time.sleep(0.2)
         outcome = client.run_trial(cmd, timeout_s=timeout_s)
     typer.echo(outcome.model_dump_json(indent=2))
-    if isinstance(outcome, TrialState):
-        raise typer.Exit(code=2)
+    if isinstance(outcome, TrialState):  # exit status FAILED (shared.cli.ExitStatus)
+        raise WorkFailedError(f"trial {tid} ended {outcome.state}: {outcome.reason}")
 
 
 def bridge_schemas(
@@ -159,11 +174,14 @@ def register(app: typer.Typer) -> None:
     app.command("bridge-schemas")(bridge_schemas)
 
 
-def main() -> None:
-    """``python -m services.robot_bridge.commands``: the same commands, standalone."""
+def main(argv: list[str] | None = None) -> None:
+    """``python -m services.robot_bridge.commands``: the same commands, standalone, inside the
+    project's one error boundary (:func:`shared.cli.exit_app`)."""
+    from shared.cli import exit_app
+
     cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     register(cli)
-    cli()
+    exit_app(cli, argv)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,8 @@ import json
 
 import pytest
 
-from services.cli import ExitStatus, main
+from services.local.cli import main
+from shared.cli import ExitStatus
 
 
 @pytest.mark.parametrize(
@@ -24,13 +25,13 @@ def test_prefer_refuses_bad_arguments(
     args: list[str], field: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     code = main(["prefer", "--experiment", "e1", "--iteration", "0", *args])
-    assert code == ExitStatus.BAD_INPUT
+    assert code == ExitStatus.USAGE
     err = capsys.readouterr().err
     assert f"{field}:" in err and "Fix:" in err
 
 
 def test_experiment_schemas_lists_keys_and_schemas(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["experiment", "schemas"]) == ExitStatus.SUCCESS
+    assert main(["experiment", "schemas"]) == ExitStatus.OK
     out = json.loads(capsys.readouterr().out)
     assert out["key_expressions"]["preference"] == "gaitpref/experiments/<experiment_id>/preference"
     pref = out["schemas"]["Preference"]

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from services.cli import main
-from services.optimizer_worker.commands import EXIT_SOLVE_FAILED
+from services.local.cli import main
+from shared.cli import ExitStatus
 
 ARGS = [
     "solve", "--velocity", "0.44", "--clearance-tau", "0.54", "--clearance", "0.076",
@@ -30,7 +30,7 @@ def test_solve_summary(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_bad_nodes_is_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["solve", "--nodes", "2"]) == 2
+    assert main(["solve", "--nodes", "2"]) == ExitStatus.USAGE == 2
     assert "--nodes" in capsys.readouterr().err
 
 
@@ -41,5 +41,13 @@ def test_solve_out_of_bounds_is_bad_input(capsys: pytest.CaptureFixture[str]) ->
 
 def test_solve_failure_exits_3(capsys: pytest.CaptureFixture[str]) -> None:
     # An iteration limit far too small to converge: the console script's exit status says so.
-    assert main(["solve", "--max-iter", "3"]) == EXIT_SOLVE_FAILED == 3
-    assert "solve failed" in capsys.readouterr().err
+    assert main(["solve", "--max-iter", "3"]) == ExitStatus.FAILED == 3
+    err = capsys.readouterr().err
+    assert "did not converge" in err and "Traceback" not in err
+
+
+def test_solve_bad_number_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
+    # click's usage message and exit 2, not a traceback
+    assert main(["solve", "--velocity", "abc"]) == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "Usage:" in err and "--velocity" in err and "Traceback" not in err

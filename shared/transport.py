@@ -1,4 +1,5 @@
-"""zenoh plumbing shared by the bridge and the simulated robot: config, QoS, payload parsing."""
+"""zenoh plumbing shared by every service: session config, QoS publishers, payload parsing,
+the blocking protocol-client base (:class:`JsonInbox`) and :func:`serve`."""
 
 from __future__ import annotations
 
@@ -12,8 +13,8 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from services.robot_bridge.settings import ZenohSettings
 from shared.schemas.bridge import ErrorReport
+from shared.zenoh_settings import ZenohSettings
 
 if TYPE_CHECKING:
     import zenoh
@@ -21,7 +22,7 @@ if TYPE_CHECKING:
 M = TypeVar("M", bound=BaseModel)
 T = TypeVar("T")
 
-log = logging.getLogger("gaitpref.robot_bridge")
+log = logging.getLogger("gaitpref.transport")
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -147,7 +148,6 @@ def undeclare_all(entities: list[Any], *, timeout_s: float = 2.0) -> None:
                     break
                 time.sleep(0.005)
     entities.clear()
-
 
 
 def serve(

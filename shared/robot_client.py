@@ -10,7 +10,6 @@ from __future__ import annotations
 import time
 from typing import TYPE_CHECKING, Literal, TypeVar
 
-from services.robot_bridge.transport import JsonInbox, reliable_publisher
 from shared import keys
 from shared.schemas.bridge import (
     ErrorReport,
@@ -19,6 +18,7 @@ from shared.schemas.bridge import (
     TrialState,
     TrialSummary,
 )
+from shared.transport import JsonInbox, reliable_publisher
 
 if TYPE_CHECKING:
     import zenoh
