@@ -15,4 +15,5 @@ export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 venv="${GAITPREF_VENV:-$root/.venv}"
 "$venv/bin/ruff" check shared services tests benchmarks
 "$venv/bin/mypy"
+"$venv/bin/lint-imports"
 "$venv/bin/python" -m pytest "$@"
