@@ -5,57 +5,40 @@ controller (real or simulated) and the learner join it as *clients* (``connect``
 message between them is routed by the bridge's session.
 
 Environment variables: ``GAITPREF_BRIDGE_*`` for :class:`BridgeSettings` and
-``GAITPREF_BRIDGE_SIM_*`` for :class:`SimRobotSettings` (lists as JSON, e.g.
-``GAITPREF_BRIDGE_LISTEN='["tcp/127.0.0.1:7447"]'``). Endpoints are explicit; multicast scouting
-is off unless asked for (containers and CI cannot rely on multicast).
+``GAITPREF_BRIDGE_SIM_*`` for :class:`SimRobotSettings`; nested fields with ``__`` and lists as
+JSON, e.g. ``GAITPREF_BRIDGE_ZENOH__LISTEN='["tcp/127.0.0.1:7447"]'`` or
+``GAITPREF_BRIDGE_SIM_ZENOH__CONNECT='["tcp/127.0.0.1:7447"]'`` (the nested ``zenoh`` field is
+:class:`shared.zenoh_settings.ZenohSettings`). Endpoints are explicit; multicast scouting is off
+unless asked for (containers and CI cannot rely on multicast).
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services.robot_bridge.sim_core import SimOptions
+from shared.robot_sim import SimOptions
+from shared.zenoh_settings import DEFAULT_ENDPOINT, ZenohSettings, service_defaults
 
 RobotId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
 
-
-class ZenohSettings(BaseModel):
-    """How a process joins the zenoh network."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    mode: Literal["peer", "client", "router"] = "peer"
-    #: Endpoints to listen on, e.g. ``tcp/127.0.0.1:7447``.
-    listen: list[str] = Field(default_factory=list)
-    #: Endpoints to connect to (peers or routers), e.g. ``tcp/127.0.0.1:7447``.
-    connect: list[str] = Field(default_factory=list)
-    multicast_scouting: bool = False
-
-    @model_validator(mode="after")
-    def _check(self) -> ZenohSettings:
-        if not self.listen and not self.connect and not self.multicast_scouting:
-            raise ValueError(
-                "no listen or connect endpoint and multicast scouting off: this process could "
-                "never meet another one. Fix: set listen (e.g. ['tcp/127.0.0.1:7447']) on one "
-                "side and connect on the other, or enable multicast_scouting"
-            )
-        return self
+#: The bridge: a router, so the controller and the learner (clients) reach each other through it.
+BRIDGE_ZENOH = ZenohSettings(mode="router", listen=[DEFAULT_ENDPOINT])
+#: The robot-side controller: a client of the bridge's router.
+ROBOT_ZENOH = ZenohSettings.client()
 
 
 class BridgeSettings(BaseSettings):
     """The robot bridge (``gaitpref bridge``)."""
 
-    model_config = SettingsConfigDict(env_prefix="GAITPREF_BRIDGE_", extra="forbid")
+    model_config = SettingsConfigDict(
+        env_prefix="GAITPREF_BRIDGE_", env_nested_delimiter="__", extra="forbid"
+    )
 
     robot_id: RobotId = "amber3m-sim"
-    #: A router, so the controller and the learner (clients) reach each other through it.
-    mode: Literal["peer", "client", "router"] = "router"
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    connect: list[str] = Field(default_factory=list)
-    multicast_scouting: bool = False
+    zenoh: Annotated[ZenohSettings, service_defaults(BRIDGE_ZENOH)] = BRIDGE_ZENOH
     #: Abort a running trial when no telemetry arrived for this long [s].
     watchdog_timeout_s: Annotated[float, Field(gt=0, le=60)] = 0.5
     #: Abort a started trial whose first telemetry frame does not arrive within this time [s].
@@ -63,16 +46,12 @@ class BridgeSettings(BaseSettings):
     #: After the controller's end status, wait this long for telemetry still in flight [s].
     end_grace_s: Annotated[float, Field(gt=0, le=10)] = 0.5
     watchdog_period_s: Annotated[float, Field(gt=0, le=1)] = 0.01
+    #: Period of the ``robot/heartbeat`` the bridge sends the controller while a trial runs [s];
+    #: keep it at most a third of the controller's ``supervision_timeout_s``.
+    heartbeat_period_s: Annotated[float, Field(gt=0, le=0.2)] = 0.1
     #: The robot's model id; None = learn it from the robot (``robot/info``, status messages).
     robot_model_id: str | None = None
     info_timeout_s: Annotated[float, Field(gt=0)] = 2.0
-
-    @property
-    def zenoh(self) -> ZenohSettings:
-        return ZenohSettings(
-            mode=self.mode, listen=self.listen, connect=self.connect,
-            multicast_scouting=self.multicast_scouting,
-        )
 
 
 class SimRobotSettings(BaseSettings):
@@ -83,19 +62,12 @@ class SimRobotSettings(BaseSettings):
     )
 
     robot_id: RobotId = "amber3m-sim"
-    mode: Literal["peer", "client", "router"] = "client"
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    multicast_scouting: bool = False
+    zenoh: Annotated[ZenohSettings, service_defaults(ROBOT_ZENOH)] = ROBOT_ZENOH
     #: 1.0 = paced in real time; k > 1 = k times faster; 0 = as fast as the CPU allows.
     real_time_factor: Annotated[float, Field(ge=0)] = 1.0
     #: Telemetry frames per zenoh message (10 = 100 messages/s at 1 kHz).
     frames_per_batch: Annotated[int, Field(ge=1, le=1000)] = 10
+    #: Stop a running trial (as an emergency stop) when the bridge's heartbeats are silent this
+    #: long or its liveliness token disappears [s]: 3 heartbeat periods, well within 0.5 s.
+    supervision_timeout_s: Annotated[float, Field(gt=0, le=0.5)] = 0.3
     sim: SimOptions = Field(default_factory=SimOptions)
-
-    @property
-    def zenoh(self) -> ZenohSettings:
-        return ZenohSettings(
-            mode=self.mode, listen=self.listen, connect=self.connect,
-            multicast_scouting=self.multicast_scouting,
-        )
