@@ -1,45 +1,42 @@
 """``gaitpref demo``: the whole product loop embedded on one machine, no pre-started services.
 
-Wiring (every process started here is stopped here, by pid):
+The composition root of the embedded system (every process started here is stopped here, by
+pid, with :mod:`services.local.harness`):
 
 * a ``redis-server`` subprocess on a free 127.0.0.1 port, without persistence, in a temporary
   directory: broker and result backend of the workers, the gait cache and the experiment store;
-* one Celery optimizer worker subprocess (``python -m services.optimizer_worker.worker_commands
-  worker --concurrency 1``, ``OMP_NUM_THREADS=1``) on that Redis;
+* one Celery optimizer worker subprocess (``OMP_NUM_THREADS=1``, concurrency 1) on that Redis;
 * in this process, each on its own zenoh session: the robot bridge (a zenoh router on a free
   loopback port, multicast scouting off), the simulated AMBER-3M controller (client), the
   experiment service (client) and a simulated operator (client) whose hidden utility over the
   action space answers each prompt with probit noise, over the same preference key any operator
   client uses.
 
-:class:`LocalRedis`, :class:`WorkerSubprocess`, :class:`EmbeddedRobot` and
-:class:`SimulatedOperator` are reused by the end-to-end test.
+:class:`HiddenUtility` and :class:`SimulatedOperator` are reused by the end-to-end test;
+:func:`demo` is the Typer command (:func:`register` adds it to an app).
 """
 
 from __future__ import annotations
 
-import contextlib
 import itertools
+import logging
 import math
 import os
 import queue
-import shutil
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import numpy.typing as npt
+import typer
 
+from services.local.harness import EmbeddedRobot, RedisServer, WorkerProcess
 from shared.action_space import ActionSpace
 from shared.errors import ServiceUnavailableError
 from shared.schemas.experiment import (
@@ -49,171 +46,6 @@ from shared.schemas.experiment import (
     PreferenceAck,
     PreferencePair,
 )
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _stop_pid(proc: subprocess.Popen[bytes], *, group: bool, timeout_s: float = 15.0) -> None:
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            if group:
-                os.killpg(proc.pid, signal.SIGTERM)
-            else:
-                os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                if group:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                else:
-                    os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
-    if group:  # pool processes may outlive their main process briefly
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)
-
-
-class LocalRedis:
-    """A ``redis-server`` subprocess on a free loopback port (no persistence).
-
-    Raises:
-        ServiceUnavailableError: ``redis-server`` is not installed or does not start.
-    """
-
-    def __init__(self, workdir: Path) -> None:
-        binary = shutil.which("redis-server")
-        if binary is None:
-            raise ServiceUnavailableError(
-                "redis-server not found. Fix: apt-get install redis-server (scripts/test.sh "
-                "does it)"
-            )
-        self.binary = binary
-        self.workdir = workdir
-        self.port = free_port()
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    @property
-    def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
-
-    def start(self, *, timeout_s: float = 10.0) -> LocalRedis:
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        self.proc = subprocess.Popen(
-            [self.binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-             "--appendonly", "no", "--dir", str(self.workdir),
-             "--logfile", str(self.workdir / "redis.log")],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                break
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2) as s:
-                    s.sendall(b"PING\r\n")
-                    if s.recv(16).startswith(b"+PONG"):
-                        return self
-            except OSError:
-                pass
-            time.sleep(0.02)
-        self.stop()
-        raise ServiceUnavailableError(
-            f"redis-server did not start on port {self.port}: see {self.workdir / 'redis.log'}"
-        )
-
-    def stop(self) -> None:
-        if self.proc is not None:
-            _stop_pid(self.proc, group=False)
-            self.proc = None
-
-
-class WorkerSubprocess:
-    """One Celery optimizer worker subprocess (its own process group, ``OMP_NUM_THREADS=1``)."""
-
-    def __init__(self, broker_url: str, log_path: Path, *, concurrency: int = 1,
-                 env: dict[str, str] | None = None) -> None:
-        self.broker_url = broker_url
-        self.log_path = log_path
-        self.concurrency = concurrency
-        self.extra_env = env or {}
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    @property
-    def pid(self) -> int | None:
-        return None if self.proc is None else self.proc.pid
-
-    def start(self) -> WorkerSubprocess:
-        env = dict(os.environ)
-        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
-                   PYTHONUNBUFFERED="1", GAITPREF_WORKER_LOG_LEVEL="INFO")
-        env.update(self.extra_env)
-        with self.log_path.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "services.optimizer_worker.worker_commands", "worker",
-                 "--concurrency", str(self.concurrency), "--broker", self.broker_url,
-                 "--hostname", f"demo-{os.getpid()}-{free_port()}@localhost"],
-                cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        return self
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-    def wait_ready(self, *, timeout_s: float = 180.0) -> WorkerSubprocess:
-        """Wait until the worker consumes and every pool process built its NLP."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            text = self.log()
-            if self.proc is not None and self.proc.poll() is not None:
-                raise ServiceUnavailableError(f"the worker exited early:\n{text[-2000:]}")
-            if " ready." in text and text.count("built NLP") >= self.concurrency:
-                return self
-            time.sleep(0.1)
-        raise ServiceUnavailableError(f"the worker was not ready in {timeout_s:g} s")
-
-    def stop(self) -> None:
-        if self.proc is not None:
-            _stop_pid(self.proc, group=True)
-            self.proc = None
-
-
-@dataclass
-class EmbeddedRobot:
-    """The robot bridge (a zenoh router) and the simulated robot, in this process."""
-
-    endpoint: str
-    robot_id: str
-    stack: ExitStack = field(default_factory=ExitStack)
-
-    @classmethod
-    @contextmanager
-    def running(cls, *, robot_id: str = "amber3m-sim", real_time_factor: float = 0.0
-                ) -> Iterator[EmbeddedRobot]:
-        from services.robot_bridge.bridge import Bridge
-        from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
-        from services.robot_bridge.sim_robot import SimRobot
-        from services.robot_bridge.transport import open_session
-
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        bs = BridgeSettings(robot_id=robot_id, listen=[endpoint])
-        rs = SimRobotSettings(robot_id=robot_id, connect=[endpoint],
-                              real_time_factor=real_time_factor)
-        with ExitStack() as stack:
-            bsess = stack.enter_context(open_session(bs.zenoh))
-            stack.enter_context(Bridge(bsess, bs))
-            rsess = stack.enter_context(open_session(rs.zenoh))
-            stack.enter_context(SimRobot(rsess, rs))
-            yield cls(endpoint=endpoint, robot_id=robot_id, stack=stack)
-
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -400,8 +232,8 @@ def run_demo(
     from services.learner.experiment_node import run as run_service
     from services.learner.experiment_settings import ExperimentSettings
     from services.learner.experiment_store import ExperimentStore
-    from services.robot_bridge.settings import ZenohSettings
-    from services.robot_bridge.transport import open_session
+    from shared.transport import open_session
+    from shared.zenoh_settings import ZenohSettings
 
     space = ActionSpace.paper_default()
     utility = HiddenUtility(space, random_seed=random_seed + 1)
@@ -409,25 +241,23 @@ def run_demo(
     with ExitStack() as stack:
         tmp = workdir or Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="gp-demo")))
         t0 = time.monotonic()
-        rds = LocalRedis(tmp / "redis").start()
-        stack.callback(rds.stop)
-        echo(f"redis-server pid {rds.proc.pid if rds.proc else '?'} on {rds.url}")
-        worker = WorkerSubprocess(rds.url, tmp / "worker.log").start()
-        stack.callback(worker.stop)
+        rds = stack.enter_context(RedisServer(tmp / "redis"))
+        echo(f"redis-server pid {rds.pid} on {rds.url}")
+        worker = stack.enter_context(
+            WorkerProcess(rds.url, log_path=tmp / "worker.log", name=f"demo-{os.getpid()}"))
         echo(f"optimizer worker pid {worker.pid} (log {tmp / 'worker.log'}), building its NLP")
         robot = stack.enter_context(EmbeddedRobot.running(real_time_factor=real_time_factor))
         echo(f"robot bridge (zenoh router {robot.endpoint}) and simulated AMBER-3M up")
         worker.wait_ready()
         echo(f"worker ready after {time.monotonic() - t0:.1f} s")
-        osess = stack.enter_context(
-            open_session(ZenohSettings(mode="client", connect=[robot.endpoint]))
-        )
+        operator_zenoh = ZenohSettings.client([robot.endpoint])
+        osess = stack.enter_context(open_session(operator_zenoh))
         client = stack.enter_context(ExperimentClient(osess, experiment_id))
         operator = stack.enter_context(SimulatedOperator(
             client, utility, random_seed=random_seed, delay_s=operator_delay_s))
         settings = ExperimentSettings(
             experiment_id=experiment_id, redis_url=rds.url, broker_url=rds.url,
-            connect=[robot.endpoint], robot_id=robot.robot_id, random_seed=random_seed,
+            zenoh=operator_zenoh, robot_id=robot.robot_id, random_seed=random_seed,
             trial_steps=trial_steps, max_iterations=iterations, presolve_next=presolve_next,
         )
         echo(f"hidden utility optimum {np.round(utility.optimum, 3).tolist()}; "
@@ -452,3 +282,30 @@ def run_demo(
              f"a* history {[round(utility.normalized(a), 3) for a in record.a_star_history]}")
         return DemoResult(record=stored or record, utility=utility)
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+def demo(
+    iterations: Annotated[int, typer.Option("--iterations", min=1)] = 3,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    trial_steps: Annotated[int, typer.Option("--trial-steps", min=1)] = 10,
+    real_time_factor: Annotated[
+        float, typer.Option("--real-time-factor", min=0.0, help="0 = as fast as possible")
+    ] = 0.0,
+    operator_delay_s: Annotated[
+        float, typer.Option("--operator-delay-s", min=0.0, help="time the operator judges [s]")
+    ] = 0.0,
+    presolve_next: Annotated[
+        bool, typer.Option("--presolve-next/--no-presolve-next",
+                           help="pre-solve the next batch of every answer while judging")
+    ] = False,
+) -> None:
+    """Run the whole loop embedded: redis-server, a worker, bridge, robot, operator."""
+    logging.basicConfig(level=logging.WARNING)
+    run_demo(iterations=iterations, random_seed=seed, trial_steps=trial_steps,
+             real_time_factor=real_time_factor, operator_delay_s=operator_delay_s,
+             presolve_next=presolve_next, echo=typer.echo)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``gaitpref demo`` to ``app``."""
+    app.command("demo")(demo)
