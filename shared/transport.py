@@ -25,15 +25,43 @@ T = TypeVar("T")
 log = logging.getLogger("gaitpref.transport")
 
 
-def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """A :class:`zenoh.Config` with explicit endpoints and multicast scouting as configured."""
+def zenoh_config(settings: ZenohSettings, *, base: zenoh.Config | None = None) -> zenoh.Config:
+    """The :class:`zenoh.Config` of a session: the one place sessions are configured.
+
+    Explicit endpoints and multicast scouting as configured; user/password authentication
+    (``transport/auth/usrpwd``) when ``settings.username`` is set; TLS
+    (``transport/link/tls``) when a CA or a certificate is set: a router's certificate is
+    its listening one, a client's its own for mutual TLS.
+
+    Args:
+        settings: how this process joins the network.
+        base: a configuration to complete (e.g. a router's JSON5 file), default an empty one.
+    """
     import zenoh
 
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(settings.mode))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
-    cfg.insert_json5("listen/endpoints", json.dumps(settings.listen))
-    cfg.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    cfg = base if base is not None else zenoh.Config()
+
+    def put(path: str, value: object) -> None:
+        cfg.insert_json5(path, json.dumps(value))
+
+    put("mode", settings.mode)
+    put("scouting/multicast/enabled", settings.multicast_scouting)
+    put("listen/endpoints", settings.listen)
+    put("connect/endpoints", settings.connect)
+    secret = settings.secret()
+    if settings.username is not None and secret is not None:
+        put("transport/auth/usrpwd/user", settings.username)
+        put("transport/auth/usrpwd/password", secret.get_secret_value())
+    if settings.tls:
+        tls = "transport/link/tls"
+        if settings.tls_root_ca_path is not None:
+            put(f"{tls}/root_ca_certificate", str(settings.tls_root_ca_path))
+        if settings.tls_certificate_path is not None:
+            side = "listen" if settings.mode == "router" else "connect"
+            put(f"{tls}/{side}_certificate", str(settings.tls_certificate_path))
+            put(f"{tls}/{side}_private_key", str(settings.tls_private_key_path))
+        # a client sends its certificate only with enable_mtls set on its side too
+        put(f"{tls}/enable_mtls", settings.tls_mutual)
     return cfg
 
 
@@ -49,10 +77,25 @@ def stop_on_signals(stop: threading.Event) -> None:
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a zenoh session (close it, or use it in ``with``)."""
+    """Open a zenoh session (close it, or use it in ``with``).
+
+    Raises:
+        ServiceUnavailableError: zenoh refused to open it (a client whose router is not up, an
+            endpoint already in use), with the endpoints to check.
+    """
     import zenoh
 
-    return zenoh.open(zenoh_config(settings))
+    from shared.errors import ServiceUnavailableError
+
+    try:
+        return zenoh.open(zenoh_config(settings))
+    except zenoh.ZError as exc:
+        reason = str(exc).split("  at ", 1)[0].strip()
+        raise ServiceUnavailableError(
+            f"zenoh ({settings.mode}, listen {settings.listen}, connect {settings.connect}): "
+            f"{reason} Fix: start the router (gaitpref bridge or gaitpref router) or check the "
+            "connect/listen endpoints"
+        ) from None
 
 
 def reliable_publisher(

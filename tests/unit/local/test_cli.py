@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -104,3 +105,22 @@ def test_worker_settings_error_is_reported_after_the_thread_reexec() -> None:
     )
     assert done.returncode == ExitStatus.USAGE, done.stderr
     assert "WorkerSettings." in done.stderr and "Traceback" not in done.stderr
+
+
+def test_client_commands_take_their_endpoint_from_the_settings(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from services.local.harness import free_port
+
+    nobody = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__CONNECT", json.dumps([nobody]))
+    monkeypatch.setenv("GAITPREF_BRIDGE_SIM_ZENOH__CONNECT", json.dumps([nobody]))
+    for argv in (["prefer", "--experiment", "e", "--iteration", "0", "--winner", "A"],
+                 ["robot-trial", "--released", "amber_p:19", "--timeout-s", "1"]):
+        assert main(argv) is ExitStatus.UNAVAILABLE
+        err = capsys.readouterr().err
+        assert nobody in err and "Fix:" in err and len(err.strip().splitlines()) == 1, err
+    # the flag overrides the settings
+    other = f"tcp/127.0.0.1:{free_port()}"
+    assert main(["robot-trial", "--released", "amber_p:19", "--connect", other]) == 4
+    assert other in capsys.readouterr().err
