@@ -28,6 +28,9 @@ ERRORS_LEAF = "errors"
 ROBOT_GAIT_LEAF = "robot/gait"
 #: bridge -> controller: ``TrialControl``, reliable, BLOCK, express, real-time priority.
 ROBOT_CONTROL_LEAF = "robot/control"
+#: bridge -> controller: a ``BridgeHeartbeat`` (JSON) every 0.1 s while a trial runs, reliable,
+#: express, real-time priority; the controller stops a trial whose heartbeats stop.
+ROBOT_HEARTBEAT_LEAF = "robot/heartbeat"
 #: controller -> anyone: binary ``TelemetryBatch`` frames (shared/schemas/bridge.py), DROP.
 ROBOT_TELEMETRY_LEAF = "robot/telemetry"
 #: controller -> bridge: ``RobotStatus`` (JSON) on every trial transition, reliable, BLOCK.
@@ -41,11 +44,13 @@ ALIVE_BRIDGE_LEAF = "alive/bridge"
 ROBOT_LEAVES = (
     GAIT_LEAF,
     CONTROL_LEAF,
+    ESTOP_LEAF,
     TRIAL_STATE_LEAF,
     TRIAL_SUMMARY_LEAF,
     ERRORS_LEAF,
     ROBOT_GAIT_LEAF,
     ROBOT_CONTROL_LEAF,
+    ROBOT_HEARTBEAT_LEAF,
     ROBOT_TELEMETRY_LEAF,
     ROBOT_STATUS_LEAF,
     ROBOT_INFO_LEAF,

@@ -45,7 +45,7 @@ from services.learner.linecospar import LineCoSparNLP
 from shared import keys
 from shared.action_space import ActionSpace
 from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
-from shared.schemas.bridge import GaitCommand, TrialState, TrialSummary
+from shared.schemas.bridge import GaitCommand, TrialState, TrialSummary, clip_reason
 from shared.schemas.experiment import (
     ExperimentConfig,
     ExperimentError,
@@ -599,15 +599,15 @@ class ExperimentService:
         if message_id is None:
             message_id, iteration = _salvage_ids(payload)
         err = ExperimentError(
-            experiment_id=self.experiment_id, key_expr=key_expr, field=exc.field,
-            problem=exc.problem, fix=exc.fix, message_id=message_id,
+            experiment_id=self.experiment_id, key_expr=key_expr, field=clip_reason(exc.field),
+            problem=clip_reason(exc.problem), fix=clip_reason(exc.fix), message_id=message_id,
             payload_excerpt=repr(payload[:200]), t_unix_s=now,
         )
-        log.warning("preference rejected: %s", exc)
+        log.warning("preference rejected: %s", clip_reason(str(exc)))
         try:
             self.store.append_log(self.experiment_id, {
                 "kind": "rejected", "t_unix_s": now, "error": err.model_dump(mode="json"),
-                "payload": payload.decode("utf-8", errors="replace")[:10000],
+                "payload": _stored_excerpt(payload), "payload_bytes": len(payload),
             })
         except ServiceUnavailableError:
             log.exception("could not log the rejected preference")
@@ -804,7 +804,20 @@ _FIXES = {
     "schema_name": "set schema_name to 'gaitpref.preference'",
     "schema_version": "set schema_version to 1",
     "message_id": "give a unique message_id (1..128 characters) or leave it out",
+    "reason": "shorten the reason to at most 500 characters",
+    "operator": "shorten the operator name to at most 128 characters",
 }
+
+#: Bytes of a rejected payload kept in the experiment's log (the rest is dropped; its length is
+#: stored), so a flood of large rejected messages cannot grow the store.
+MAX_STORED_PAYLOAD_BYTES = 1024
+
+
+def _stored_excerpt(payload: bytes) -> str:
+    """The head of ``payload`` as text of at most :data:`MAX_STORED_PAYLOAD_BYTES` UTF-8 bytes
+    (invalid UTF-8 replaced by U+FFFD; a character cut at the end is dropped)."""
+    text = payload[:MAX_STORED_PAYLOAD_BYTES].decode("utf-8", errors="replace")
+    return text.encode()[:MAX_STORED_PAYLOAD_BYTES].decode("utf-8", errors="ignore")
 
 
 def _parse_preference(payload: bytes) -> Preference:
@@ -849,6 +862,6 @@ def _salvage_ids(payload: bytes) -> tuple[str | None, int | None]:
     mid = data.get("message_id")
     it = data.get("iteration")
     return (
-        mid if isinstance(mid, str) else None,
+        mid if isinstance(mid, str) and 0 < len(mid) <= 128 else None,
         it if isinstance(it, int) and not isinstance(it, bool) else None,
     )

@@ -35,6 +35,8 @@ more CPU to encode than the robot's control loop). One ``robot/telemetry`` messa
 
 from __future__ import annotations
 
+import json
+import math
 import struct
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated, Literal
@@ -44,14 +46,151 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from shared.errors import InputError
+from shared.robot_model import ACTUATED, JOINT_NAMES, AmberParams
+from shared.schemas.gait import BezierGaitFields
 
 if TYPE_CHECKING:
     from shared.schemas.gait import GaitResult
 
 BRIDGE_SCHEMA_VERSION = 1
 
-Vector14 = Annotated[list[float], Field(min_length=14, max_length=14)]
+# ---- physical envelope of a trial ---------------------------------------------------------------
+# Every bound below is checked when a message is parsed, so an absurd command is refused by the
+# bridge *and* by the controller (defence in depth) before anything moves. Each bound is
+# documented with its reason in README.md, "Bridge protocol" / "Physical envelope".
+
+#: Longest free-text reason (stop/estop, refusal, fall, error) [characters]; a longer one is
+#: refused on input and clipped by the services that write their own (:func:`clip_reason`).
+MAX_REASON_CHARS = 500
+#: Longest trial, whichever ends first: 2000 steps (an experiment trial is 10) or 600 s.
+MAX_TRIAL_STEPS = 2000
+MAX_TRIAL_DURATION_S = 600.0
+#: A joint angle of the desired outputs may pass a hardware joint limit by at most this much
+#: [rad] (~3 deg): the optimizer enforces the limits at its collocation points only, so the
+#: Bezier curve may overshoot slightly between them; the converged released gaits stay >= 0.05 rad
+#: inside.
+JOINT_LIMIT_TOLERANCE_RAD = 0.05
+#: Bezier coefficients lie in the optimizer's box ``[-pi, pi]`` [rad] (interior coefficients of
+#: a curve that stays within the joint limits may themselves lie outside them).
+ALPHA_BOUND_RAD = float(np.pi)
+#: Phase samples at which the desired output curve is checked against the joint limits.
+_ALPHA_CHECK_TAU = np.linspace(0.0, 1.0, 101)
+#: ``x0`` envelope, the optimizer's generous boxes (services/optimizer_worker/collocation.py):
+#: base x within +-2 m, base z in [0.5, 2] m, pitch within +-1 rad, base velocities within
+#: +-3 m/s (rad/s for the pitch), actuated joint velocities within
+#: ``AmberParams.joint_velocity_limit_radps`` (10 rad/s), each with 1 % slack.
+X0_BASE_X_BOUND_M = 2.0
+X0_BASE_Z_RANGE_M = (0.5, 2.0)
+X0_PITCH_BOUND_RAD = 1.0
+X0_BASE_VELOCITY_BOUND = 3.0
+X0_JOINT_VELOCITY_BOUND_RADPS = 10.0
+_X0_SLACK = 1.01
+#: ``theta = c q`` is the forward hip position [m]: within +-5 m, and the phase range
+#: ``|theta_minus - theta_plus|`` at least 1 mm (a step of the action space is >= 0.1 m).
+THETA_BOUND_M = 5.0
+MIN_PHASE_RANGE_M = 1e-3
+#: Push: |force| <= 200 N (about the robot's weight, 212 N: a stronger push is a blow, not a
+#: perturbation a gait is judged on) for at most 1 s (about two steps).
+MAX_PUSH_FORCE_N = 200.0
+MAX_PUSH_DURATION_S = 1.0
+#: Treadmill belt speed: |speed| <= 2 m/s (over three times the fastest gait of the action
+#: space, 0.6 m/s; a lab treadmill for a 1 m biped).
+MAX_TREADMILL_SPEED_MPS = 2.0
+MAX_PERTURBATIONS = 32
+#: Gains: kp <= 10000 N m/rad and kd <= 1000 N m s/rad (a 0.01 rad or 0.1 rad/s error then
+#: asks for at most the 100 N m torque limit); epsilon in (0, 200] [1/s].
+MAX_KP_NM_PER_RAD = 10000.0
+MAX_KD_NMS_PER_RAD = 1000.0
+
+Reason = Annotated[str, Field(max_length=MAX_REASON_CHARS)]
+#: A finite float (pydantic accepts inf and NaN in a plain float field).
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+Vector14 = Annotated[list[Finite], Field(min_length=14, max_length=14)]
 TrialId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:\-]+$")]
+
+
+def clip_reason(text: str, limit: int = MAX_REASON_CHARS) -> str:
+    """``text`` cut to at most ``limit`` characters (an ellipsis marks a cut), for reasons a
+    service writes itself from foreign text (exception messages, payload excerpts) and for logs."""
+    if len(text) <= limit:
+        return text
+    return text[: limit - 1] + "\u2026"
+
+
+def _bernstein_matrix(tau: npt.NDArray[np.float64], degree: int = 5) -> npt.NDArray[np.float64]:
+    """``(len(tau), degree + 1)`` Bernstein basis values (for the alpha range check)."""
+    k = np.arange(degree + 1)
+    binom = np.array([math.comb(degree, int(i)) for i in k], dtype=float)
+    return binom * tau[:, None] ** k * (1.0 - tau[:, None]) ** (degree - k)
+
+
+_ALPHA_BASIS = _bernstein_matrix(_ALPHA_CHECK_TAU)
+
+
+def check_alpha(alpha: list[list[float]]) -> list[list[float]]:
+    """Shape, finiteness and range of ``alpha`` ``(4, 6)`` [rad] (rows = actuated joints in q
+    order): every coefficient within :data:`ALPHA_BOUND_RAD`, and the desired output curve
+    ``b(tau)``, tau in [0, 1], within the joint limits of :class:`AmberParams` plus
+    :data:`JOINT_LIMIT_TOLERANCE_RAD`.
+
+    Raises:
+        ValueError: naming the row, the joint and the fix (pydantic reports it under ``alpha``).
+    """
+    if any(len(row) != 6 for row in alpha):
+        raise ValueError("alpha must be 4 rows of 6 Bezier coefficients (alpha_0..alpha_5)")
+    a = np.asarray(alpha, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise ValueError("alpha must be finite: send the solved gait's coefficients")
+    if np.max(np.abs(a)) > ALPHA_BOUND_RAD:
+        raise ValueError(
+            f"alpha has a coefficient of {np.max(np.abs(a)):.3g} rad, outside +-pi: send a "
+            "solved gait's coefficients (the optimizer keeps them within +-pi)"
+        )
+    params = AmberParams()
+    lower, upper = params.joint_lower, params.joint_upper
+    curve = _ALPHA_BASIS @ a.T  # (n_tau, 4)
+    tol = JOINT_LIMIT_TOLERANCE_RAD
+    for i, joint in enumerate(ACTUATED):
+        lo, hi = float(curve[:, i].min()), float(curve[:, i].max())
+        if lo < lower[i] - tol or hi > upper[i] + tol:
+            raise ValueError(
+                f"alpha row {i} ({JOINT_NAMES[joint]}) asks for {lo:.3f}..{hi:.3f} rad, outside "
+                f"the joint limits [{lower[i]}, {upper[i]}] rad (+-{tol} rad): send a gait "
+                "solved for this robot (a solve that did not converge is not a gait to run)"
+            )
+    return alpha
+
+
+def check_x0(x0: list[float]) -> list[float]:
+    """``x0 = [q; v]`` (14) within the envelope above (joint positions within the joint limits
+    plus :data:`JOINT_LIMIT_TOLERANCE_RAD`).
+
+    Raises:
+        ValueError: naming the coordinate and its bound.
+    """
+    params = AmberParams()
+    s = _X0_SLACK
+    bounds: list[tuple[float, float]] = [
+        (-X0_BASE_X_BOUND_M * s, X0_BASE_X_BOUND_M * s),
+        (X0_BASE_Z_RANGE_M[0] / s, X0_BASE_Z_RANGE_M[1] * s),
+        (-X0_PITCH_BOUND_RAD * s, X0_PITCH_BOUND_RAD * s),
+    ]
+    tol = JOINT_LIMIT_TOLERANCE_RAD
+    bounds += [
+        (float(lo) - tol, float(hi) + tol)
+        for lo, hi in zip(params.joint_lower, params.joint_upper, strict=True)
+    ]
+    bounds += [(-X0_BASE_VELOCITY_BOUND * s, X0_BASE_VELOCITY_BOUND * s)] * 3
+    bounds += [(-X0_JOINT_VELOCITY_BOUND_RADPS * s, X0_JOINT_VELOCITY_BOUND_RADPS * s)] * 4
+    for i, (x, (lo, hi)) in enumerate(zip(x0, bounds, strict=True)):
+        if not lo <= x <= hi:
+            name = ("q." if i < 7 else "v.") + JOINT_NAMES[i % 7]
+            raise ValueError(
+                f"x0[{i}] ({name}) = {x:.6g} is outside [{lo:.4g}, {hi:.4g}]: send the solved "
+                "gait's post-impact state"
+            )
+    return x0
 
 
 class ControllerGains(BaseModel):
@@ -65,9 +204,13 @@ class ControllerGains(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     mode: Literal["io_linearization", "pd"] = "io_linearization"
-    epsilon: Annotated[float, Field(gt=0, le=200)] = 15.0
-    kp_nm_per_rad: Annotated[float, Field(ge=0)] = 400.0
-    kd_nms_per_rad: Annotated[float, Field(ge=0)] = 4.0
+    epsilon: Annotated[float, Field(gt=0, le=200, allow_inf_nan=False)] = 15.0
+    kp_nm_per_rad: Annotated[
+        float, Field(ge=0, le=MAX_KP_NM_PER_RAD, allow_inf_nan=False)
+    ] = 400.0
+    kd_nms_per_rad: Annotated[
+        float, Field(ge=0, le=MAX_KD_NMS_PER_RAD, allow_inf_nan=False)
+    ] = 4.0
     feedforward: bool = True
 
 
@@ -81,54 +224,73 @@ class Perturbation(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     kind: Literal["push", "treadmill"]
-    start_s: Annotated[float, Field(ge=0)]
-    duration_s: Annotated[float, Field(ge=0)] = 0.1
-    force_n: float = 0.0
-    speed_mps: float = 0.0
+    start_s: Annotated[float, Field(ge=0, le=MAX_TRIAL_DURATION_S, allow_inf_nan=False)]
+    duration_s: Annotated[
+        float, Field(ge=0, le=MAX_PUSH_DURATION_S, allow_inf_nan=False)
+    ] = 0.1
+    force_n: Annotated[
+        float, Field(ge=-MAX_PUSH_FORCE_N, le=MAX_PUSH_FORCE_N, allow_inf_nan=False)
+    ] = 0.0
+    speed_mps: Annotated[
+        float,
+        Field(ge=-MAX_TREADMILL_SPEED_MPS, le=MAX_TREADMILL_SPEED_MPS, allow_inf_nan=False),
+    ] = 0.0
 
 
-class GaitCommand(BaseModel):
-    """learner -> bridge -> controller: one gait to run as one trial."""
+class GaitCommand(BezierGaitFields):
+    """learner -> bridge -> controller: one gait to run as one trial.
+
+    The gait (alpha, phase range, x0, step time) is :class:`shared.schemas.gait.BezierGaitFields`;
+    a command narrows the step time and phase range to what a robot may be asked to run.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     schema_name: Literal["gaitpref.gait_command"] = "gaitpref.gait_command"
     schema_version: Literal[1] = 1
     trial_id: TrialId
-    model_id: str = Field(min_length=1)
-    alpha: Annotated[list[list[float]], Field(min_length=4, max_length=4)]
+    model_id: str = Field(min_length=1, max_length=128)
     step_time_s: Annotated[float, Field(gt=0, le=5)]
-    theta_plus: float
-    theta_minus: float
-    x0: Vector14
+    theta_plus: Annotated[float, Field(ge=-THETA_BOUND_M, le=THETA_BOUND_M, allow_inf_nan=False)]
+    theta_minus: Annotated[
+        float, Field(ge=-THETA_BOUND_M, le=THETA_BOUND_M, allow_inf_nan=False)
+    ]
     gains: ControllerGains = Field(default_factory=ControllerGains)
     #: End the trial after this many steps or this long, whichever comes first (at least one).
-    n_steps: Annotated[int, Field(ge=1, le=100000)] | None = None
-    duration_s: Annotated[float, Field(gt=0, le=3600)] | None = None
-    perturbations: list[Perturbation] = Field(default_factory=list)
+    n_steps: Annotated[int, Field(ge=1, le=MAX_TRIAL_STEPS)] | None = None
+    duration_s: Annotated[
+        float, Field(gt=0, le=MAX_TRIAL_DURATION_S, allow_inf_nan=False)
+    ] | None = None
+    perturbations: list[Perturbation] = Field(
+        default_factory=list, max_length=MAX_PERTURBATIONS
+    )
     #: The action that produced the gait (project order) and the cache id, for the record.
-    action: Annotated[list[float], Field(min_length=5, max_length=5)] | None = None
-    gait_id: str | None = None
+    action: Annotated[list[Finite], Field(min_length=5, max_length=5)] | None = None
+    gait_id: Annotated[str, Field(max_length=128)] | None = None
     #: Sender's wall clock (``time.time()``) when the command was published [s]; for latency.
-    sent_at_unix_s: float | None = None
+    sent_at_unix_s: Finite | None = None
 
+    # Field validators (not model validators), so they hold wherever the gait fields are
+    # declared (a shared gait base class included).
     @field_validator("alpha")
     @classmethod
-    def _alpha_shape(cls, v: list[list[float]]) -> list[list[float]]:
-        if any(len(row) != 6 for row in v):
-            raise ValueError("alpha must be 4 rows of 6 Bezier coefficients (alpha_0..alpha_5)")
-        if not np.all(np.isfinite(np.asarray(v, dtype=float))):
-            raise ValueError("alpha must be finite")
-        return v
+    def _alpha_in_range(cls, v: list[list[float]]) -> list[list[float]]:
+        return check_alpha(v)
+
+    @field_validator("x0")
+    @classmethod
+    def _x0_in_range(cls, v: list[float]) -> list[float]:
+        return check_x0(v)
 
     @model_validator(mode="after")
     def _check(self) -> GaitCommand:
         if self.n_steps is None and self.duration_s is None:
             raise ValueError("set n_steps or duration_s (or both): a trial must end")
-        if abs(self.theta_minus - self.theta_plus) < 1e-6:
-            raise ValueError("theta_minus must differ from theta_plus (the phase range is empty)")
-        if not np.all(np.isfinite(np.asarray(self.x0, dtype=float))):
-            raise ValueError("x0 must be finite")
+        if abs(self.theta_minus - self.theta_plus) < MIN_PHASE_RANGE_M:
+            raise ValueError(
+                f"theta_minus must differ from theta_plus by at least {MIN_PHASE_RANGE_M} m "
+                "(the phase range is empty): send the solved gait's theta_plus and theta_minus"
+            )
         return self
 
     @property
@@ -162,11 +324,7 @@ class GaitCommand(BaseModel):
         return cls(
             trial_id=trial_id,
             model_id=result.model_id,
-            alpha=result.alpha,
-            step_time_s=result.step_time_s,
-            theta_plus=result.theta_plus,
-            theta_minus=result.theta_minus,
-            x0=result.x0,
+            **result.gait_fields(),
             gains=gains or ControllerGains(epsilon=15.0),
             n_steps=n_steps,
             duration_s=duration_s,
@@ -185,8 +343,37 @@ class TrialControl(BaseModel):
     schema_version: Literal[1] = 1
     trial_id: TrialId | None = None
     command: Literal["start", "stop", "estop"]
-    reason: str = ""
-    sent_at_unix_s: float | None = None
+    reason: Reason = ""
+    sent_at_unix_s: Finite | None = None
+
+
+def asks_for_estop(payload: bytes) -> bool:
+    """Whether a :class:`TrialControl` payload that failed validation still asks for
+    ``command: estop`` (a JSON object). The bridge and the controller honour such a request as
+    an emergency stop while rejecting the message: fail safe, whatever else is wrong with it."""
+    try:
+        doc = json.loads(payload)
+    except ValueError:
+        return False
+    return isinstance(doc, dict) and doc.get("command") == "estop"
+
+
+class BridgeHeartbeat(BaseModel):
+    """bridge -> controller: "I supervise trial ``trial_id``", every ``heartbeat_period_s``
+    (0.1 s) from the relayed ``start`` until the trial ends. The controller stops a trial whose
+    heartbeats stop (see :mod:`services.robot_bridge.supervision`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.bridge_heartbeat"] = "gaitpref.bridge_heartbeat"
+    schema_version: Literal[1] = 1
+    robot_id: str = Field(max_length=64)
+    trial_id: TrialId
+    #: 0, 1, ... per trial.
+    seq: Annotated[int, Field(ge=0)]
+    #: The bridge's heartbeat period [s].
+    period_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
+    sent_at_unix_s: Finite
 
 
 TrialStateName = Literal["accepted", "refused", "running", "finished", "aborted"]
@@ -202,7 +389,7 @@ class TrialState(BaseModel):
     robot_id: str
     trial_id: str
     state: TrialStateName
-    reason: str = ""
+    reason: Reason = ""
 
 
 RobotStateName = Literal["idle", "loaded", "running", "completed", "fell", "stopped", "estopped"]
@@ -219,7 +406,7 @@ class RobotStatus(BaseModel):
     model_id: str
     trial_id: str | None = None
     state: RobotStateName
-    reason: str = ""
+    reason: Reason = ""
     t_s: float = 0.0
     steps: int = 0
     frames_sent: int = 0
@@ -255,7 +442,7 @@ class TrialSummary(BaseModel):
     model_id: str
     trial_id: str
     outcome: TrialOutcome
-    reason: str = ""
+    reason: Reason = ""
     #: Walked = ran to its end (steps or duration) without falling and without an abort.
     walked: bool
     fell: bool
@@ -286,16 +473,17 @@ class ErrorReport(BaseModel):
     robot_id: str
     source: Literal["bridge", "robot"]
     key_expr: str
-    reason: str
+    reason: Reason
     trial_id: str | None = None
     #: The first bytes of the offending payload (repr), for the log.
-    payload_excerpt: str = ""
+    payload_excerpt: Annotated[str, Field(max_length=1024)] = ""
     t_unix_s: float
 
 
 JSON_SCHEMAS: tuple[type[BaseModel], ...] = (
     GaitCommand,
     TrialControl,
+    BridgeHeartbeat,
     TrialState,
     RobotStatus,
     RobotInfo,

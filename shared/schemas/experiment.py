@@ -33,7 +33,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from shared.schemas.bridge import TrialSummary
+from shared.schemas.bridge import MAX_REASON_CHARS, Reason, TrialSummary
 
 EXPERIMENT_SCHEMA_VERSION = 1
 
@@ -89,7 +89,7 @@ class Preference(BaseModel):
     iteration: Annotated[int, Field(ge=0)]
     pairs: list[PreferencePair] = Field(default_factory=list, max_length=325)
     no_preference: bool = False
-    reason: Annotated[str, Field(max_length=2000)] = ""
+    reason: Reason = ""
     operator: Annotated[str, Field(max_length=128)] = ""
     message_id: MessageId = Field(default_factory=_new_message_id)
     sent_at_unix_s: float | None = None
@@ -120,12 +120,12 @@ class ExperimentError(BaseModel):
     schema_version: Literal[1] = 1
     experiment_id: str
     key_expr: str
-    field: str
-    problem: str
-    fix: str
+    field: Annotated[str, Field(max_length=MAX_REASON_CHARS)]
+    problem: Reason
+    fix: Reason
     message_id: str | None = None
     #: The first bytes of the offending payload (repr), for the log.
-    payload_excerpt: str = ""
+    payload_excerpt: Annotated[str, Field(max_length=1024)] = ""
     t_unix_s: float
 
 

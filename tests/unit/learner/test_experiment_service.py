@@ -352,3 +352,20 @@ def test_store_outage_rejects_the_preference_and_loses_nothing(
     assert ack.accepted and not ack.duplicate, err
     stored = store.load("e1")
     assert stored is not None and stored.applied_message_ids == ["m-outage"]
+
+
+def test_a_huge_rejected_preference_is_stored_capped_at_1_kb(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    raw = payload(reason="\u00e9" * 100_000, message_id="m" * 5000)
+    ack, err = svc.handle_preference(raw)
+    assert not ack.accepted and err is not None
+    assert err.field == "reason" and "500" in err.problem and "500" in err.fix
+    assert ack.message_id is None  # a 5000-character id is not echoed back
+    (entry,) = store.log("e1")
+    assert entry["payload_bytes"] == len(raw)
+    assert 1000 <= len(entry["payload"].encode()) <= 1024
+    assert raw.decode().startswith(entry["payload"])
+    assert len(json.dumps(entry)) < 4096

@@ -1,0 +1,70 @@
+"""The robot-side watchdog (services/robot_bridge/supervision.py) on a fake clock."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.robot_bridge.supervision import SupervisionWatchdog
+
+
+def _armed(now: float = 100.0, timeout_s: float = 0.3) -> SupervisionWatchdog:
+    dog = SupervisionWatchdog(timeout_s=timeout_s)
+    dog.set_bridge_alive(True)
+    dog.arm("t1", now)
+    return dog
+
+
+def test_a_supervised_trial_runs_while_heartbeats_arrive() -> None:
+    dog = _armed()
+    for k in range(1, 50):
+        now = 100.0 + 0.1 * k
+        assert dog.beat("t1", now)
+        assert dog.check(now + 0.29) is None
+    assert dog.heartbeats == 49
+
+
+def test_silent_heartbeats_stop_the_trial_after_the_timeout() -> None:
+    dog = _armed(timeout_s=0.25)  # binary-exact times below
+    dog.beat("t1", 100.5)
+    assert dog.check(100.75) is None  # exactly the timeout: still fine
+    reason = dog.check(100.875)
+    assert reason is not None and "no bridge heartbeat for 0.375 s (> 0.25 s)" in reason
+
+
+def test_the_first_heartbeat_is_due_within_the_timeout_of_the_start() -> None:
+    dog = _armed(now=5.0)
+    assert dog.check(5.3) is None
+    assert dog.check(5.31) is not None
+
+
+def test_heartbeats_of_another_trial_do_not_count() -> None:
+    dog = _armed()
+    assert not dog.beat("other", 100.2)
+    assert dog.check(100.35) is not None
+
+
+def test_losing_the_bridge_token_stops_at_once_even_if_it_comes_back() -> None:
+    dog = _armed()
+    dog.beat("t1", 100.05)
+    dog.set_bridge_alive(False)
+    assert "liveliness" in (dog.check(100.06) or "")
+    dog.set_bridge_alive(True)  # a new bridge: the trial it did not supervise still stops
+    assert dog.check(100.07) is not None
+
+
+def test_a_trial_armed_without_a_bridge_stops_at_once() -> None:
+    dog = SupervisionWatchdog(timeout_s=0.3)
+    dog.arm("t1", 0.0)
+    assert dog.check(0.0) is not None
+
+
+def test_no_trial_nothing_to_stop() -> None:
+    dog = _armed()
+    dog.disarm()
+    assert dog.check(1e9) is None
+    assert not dog.beat("t1", 1e9)
+
+
+def test_timeout_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="timeout_s"):
+        SupervisionWatchdog(timeout_s=0.0)
