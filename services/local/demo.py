@@ -232,6 +232,7 @@ def run_demo(
     from services.learner.experiment_node import run as run_service
     from services.learner.experiment_settings import ExperimentSettings
     from services.learner.experiment_store import ExperimentStore
+    from services.optimizer_worker.settings import OptimizerClientSettings
     from shared.transport import open_session
     from shared.zenoh_settings import ZenohSettings
 
@@ -256,7 +257,8 @@ def run_demo(
         operator = stack.enter_context(SimulatedOperator(
             client, utility, random_seed=random_seed, delay_s=operator_delay_s))
         settings = ExperimentSettings(
-            experiment_id=experiment_id, redis_url=rds.url, broker_url=rds.url,
+            experiment_id=experiment_id, redis=rds.settings(),
+            optimizer=OptimizerClientSettings(redis=rds.settings()),
             zenoh=operator_zenoh, robot_id=robot.robot_id, random_seed=random_seed,
             trial_steps=trial_steps, max_iterations=iterations, presolve_next=presolve_next,
         )

@@ -23,6 +23,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
@@ -30,11 +31,14 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Self
+from typing import TYPE_CHECKING, Any, Self
 
 from shared import keys
 from shared.errors import ServiceUnavailableError
 from shared.schemas.gait import SolverOptions
+
+if TYPE_CHECKING:
+    from shared.redis_client import RedisSettings
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: ``python -m <this>`` is the ``gaitpref`` command line.
@@ -270,6 +274,17 @@ class RedisServer(ManagedProcess):
         scheme = "redis" if self.tls is None else "rediss"
         return f"{scheme}://127.0.0.1:{self.port}/0"
 
+    def settings(self) -> RedisSettings:
+        """The :class:`shared.redis_client.RedisSettings` of this server (URL, password, CA)."""
+        from pydantic import SecretStr
+
+        from shared.redis_client import RedisSettings
+
+        return RedisSettings(
+            url=self.url, password=None if self.password is None else SecretStr(self.password),
+            tls_ca_certs_path=None if self.tls is None else str(self.tls.ca_path),
+        )
+
     def client(self, **kwargs: Any) -> Any:
         """A redis-py client of this server (password and CA filled in)."""
         import redis
@@ -413,6 +428,11 @@ def bridge_process(endpoint: str, robot_id: str, *, log_path: Path | None = None
                             log_path=log_path)
 
 
+def router_process(endpoint: str, *, log_path: Path | None = None) -> ManagedProcess:
+    """``gaitpref router``: a bare zenoh router listening on ``endpoint``."""
+    return gaitpref_process(["router", "--listen", endpoint], log_path=log_path)
+
+
 def sim_robot_process(endpoint: str, robot_id: str, *, real_time_factor: float = 0.0,
                       log_path: Path | None = None) -> ManagedProcess:
     """``gaitpref sim-robot``: the simulated AMBER-3M, a zenoh client of ``endpoint``
@@ -446,8 +466,6 @@ def client_session(endpoint: str, *, timeout_s: float = 60.0) -> Any:
     Raises:
         ServiceUnavailableError: no router answered in ``timeout_s`` seconds.
     """
-    import zenoh
-
     from shared.transport import open_session
     from shared.zenoh_settings import ZenohSettings
 
@@ -455,7 +473,7 @@ def client_session(endpoint: str, *, timeout_s: float = 60.0) -> Any:
     while True:
         try:
             return open_session(ZenohSettings.client([endpoint]))
-        except zenoh.ZError as exc:
+        except ServiceUnavailableError as exc:  # open_session's form of zenoh's ZError
             if time.monotonic() > deadline:
                 raise ServiceUnavailableError(
                     f"no zenoh router at {endpoint} after {timeout_s:g} s: {exc}") from exc
@@ -510,3 +528,51 @@ class EmbeddedRobot:
             rsess = stack.enter_context(open_session(rs.zenoh))
             stack.enter_context(SimRobot(rsess, rs))
             yield cls(endpoint=endpoint, robot_id=robot_id)
+
+
+class TelemetryProbe:
+    """An independent listener of one robot's 1 kHz telemetry on ``session``: every batch goes
+    into :attr:`log` (a :class:`services.robot_bridge.summary.TelemetryLog`, which counts frames
+    and sequence gaps) and its arrival time [s, ``time.monotonic``] into :attr:`arrivals`.
+
+    Subscribed from ``__enter__`` (then ``settle_s`` for the subscription to propagate) until
+    ``__exit__``.
+    """
+
+    def __init__(self, session: Any, robot_id: str, *, trial_id: str, settle_s: float = 0.2
+                 ) -> None:
+        from services.robot_bridge.summary import TelemetryLog
+
+        self.session = session
+        self.key = keys.robot_key(robot_id, keys.ROBOT_TELEMETRY_LEAF)
+        self.settle_s = settle_s
+        self.log = TelemetryLog(trial_id=trial_id)
+        self.arrivals: list[float] = []
+        self._lock = threading.Lock()
+        self._sub: Any = None
+
+    def _on_batch(self, sample: Any) -> None:
+        from shared.schemas.bridge import decode_telemetry
+
+        batch = decode_telemetry(sample.payload.to_bytes())
+        with self._lock:
+            self.log.add(batch)
+            self.arrivals.append(time.monotonic())
+
+    @property
+    def wall_span_s(self) -> float:
+        """Wall time from the first to the last batch [s] (nan with fewer than two)."""
+        with self._lock:
+            return (self.arrivals[-1] - self.arrivals[0] if len(self.arrivals) > 1
+                    else float("nan"))
+
+    def __enter__(self) -> Self:
+        self._sub = self.session.declare_subscriber(self.key, self._on_batch)
+        time.sleep(self.settle_s)
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import sys
 import time
@@ -16,10 +17,12 @@ import redis
 from services.local.harness import (
     ManagedProcess,
     RedisServer,
+    client_session,
     endpoint_port,
     free_port,
     loopback_endpoint,
     make_tls_files,
+    router_process,
     wait_port,
 )
 from shared.errors import ServiceUnavailableError
@@ -126,3 +129,12 @@ def test_redis_over_tls_only(tmp_path: Path) -> None:
         assert server.client().ping()
         with pytest.raises(redis.exceptions.ConnectionError):
             redis.Redis(port=server.port, socket_timeout=1).ping()  # plain TCP is refused
+
+
+def test_router_process_takes_client_sessions_and_stops_cleanly(tmp_path: Path) -> None:
+    endpoint = loopback_endpoint()
+    with router_process(endpoint, log_path=tmp_path / "router.log") as router:
+        with client_session(endpoint, timeout_s=60.0) as session:
+            assert str(session.zid())
+        router.kill(signal.SIGTERM)
+        assert router.wait(timeout_s=30) == 0, router.log()[-2000:]
