@@ -18,6 +18,10 @@ ROBOTS_PREFIX = f"{ZENOH_PREFIX}/robots"
 GAIT_LEAF = "gait"
 #: learner -> bridge: a ``TrialControl`` (JSON: start / stop / estop), reliable, BLOCK.
 CONTROL_LEAF = "control"
+#: learner or an operator -> bridge and controller: a ``TrialControl`` with command ``estop``
+#: (JSON), reliable, BLOCK, express, real-time priority. The one key operators may stop a
+#: trial on (the router's ACL, :mod:`shared.zenoh_acl`, keeps ``control`` the learner's).
+ESTOP_LEAF = "estop"
 #: bridge -> learner: ``TrialState`` updates (JSON), reliable, BLOCK.
 TRIAL_STATE_LEAF = "trial/state"
 #: bridge -> learner: one ``TrialSummary`` (JSON) per finished trial, reliable, BLOCK.
