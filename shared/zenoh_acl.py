@@ -1,0 +1,205 @@
+"""Who may publish what on the zenoh network: the router's access control, built in one place.
+
+The router (``gaitpref router``) authenticates every session with a user name and password
+(zenoh ``transport.auth.usrpwd``) and filters every message with the ``access_control`` section
+that :func:`access_control` builds from the key expressions of :mod:`shared.keys`. User names
+are roles:
+
+* ``learner`` (the experiment service): gait commands and trial control (``gait``,
+  ``control``), emergency stops (``estop``), and the experiments' ``state`` (also as a
+  queryable), ``ack`` and ``errors``;
+* ``bridge``: the trial's ``trial/state`` and ``trial/summary``, ``errors``, and the relayed
+  ``robot/gait``, ``robot/control``, ``robot/heartbeat``; the liveliness token ``alive/bridge``;
+* ``robot`` (the robot-side controller, real or simulated): ``robot/telemetry``,
+  ``robot/status``, ``errors``, the ``robot/info`` queryable, the token ``alive/robot``;
+* ``operator-<name>``: ``preference`` of the experiments :class:`AccessPolicy` lists for that
+  operator, and ``estop`` of every robot.
+
+Everything else is denied (``default_permission: deny``): a session of any other user may only
+observe, and a session without valid credentials is refused by the router before any message.
+Every authenticated session may observe: subscribe, query, watch liveliness, and receive what
+is delivered under ``gaitpref/**``.
+
+zenoh checks every message twice at the router, on *ingress* from the sender and on *egress*
+to each receiver, and both must be allowed; a rule applies when one of its key expressions
+includes the message's. A denied put is dropped silently (the publisher sees no error).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from shared import keys
+
+LEARNER_USER = "learner"
+BRIDGE_USER = "bridge"
+ROBOT_USER = "robot"
+OPERATOR_USER_PREFIX = "operator-"
+
+#: Roles with a fixed user name, and the robot leaves each may publish (put).
+ROBOT_LEAF_PUBLISHERS: dict[str, tuple[str, ...]] = {
+    keys.GAIT_LEAF: (LEARNER_USER,),
+    keys.CONTROL_LEAF: (LEARNER_USER,),
+    keys.TRIAL_STATE_LEAF: (BRIDGE_USER,),
+    keys.TRIAL_SUMMARY_LEAF: (BRIDGE_USER,),
+    keys.ERRORS_LEAF: (BRIDGE_USER, ROBOT_USER),
+    keys.ROBOT_GAIT_LEAF: (BRIDGE_USER,),
+    keys.ROBOT_CONTROL_LEAF: (BRIDGE_USER,),
+    keys.ROBOT_HEARTBEAT_LEAF: (BRIDGE_USER,),
+    keys.ROBOT_TELEMETRY_LEAF: (ROBOT_USER,),
+    keys.ROBOT_STATUS_LEAF: (ROBOT_USER,),
+}
+#: ``estop``: the learner and every operator.
+ESTOP_PUBLISHERS: tuple[str, ...] = (LEARNER_USER,)
+#: Liveliness tokens: the one role that may declare each.
+ROBOT_TOKEN_OWNERS: dict[str, str] = {
+    keys.ALIVE_BRIDGE_LEAF: BRIDGE_USER,
+    keys.ALIVE_ROBOT_LEAF: ROBOT_USER,
+}
+#: Queryables: the one role that may answer each.
+ROBOT_QUERYABLE_OWNERS: dict[str, str] = {keys.ROBOT_INFO_LEAF: ROBOT_USER}
+#: Experiment leaves the learner publishes (``preference`` is the operators').
+EXPERIMENT_LEARNER_LEAVES: tuple[str, ...] = (
+    keys.EXPERIMENT_STATE_LEAF,
+    keys.EXPERIMENT_ACK_LEAF,
+    keys.EXPERIMENT_ERRORS_LEAF,
+)
+
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+
+
+def _check_name(value: str) -> str:
+    if not value or not set(value) <= _NAME_CHARS:
+        raise ValueError(
+            f"{value!r} is not a plain name: use letters, digits, '.', '-' or '_' (e.g. 'alice')"
+        )
+    return value
+
+
+def _check_robot_id(value: str) -> str:
+    return value if value == "*" else _check_name(value)
+
+
+PlainName = Annotated[str, AfterValidator(_check_name)]
+RobotIdPattern = Annotated[str, AfterValidator(_check_robot_id)]
+
+
+def operator_user(name: str) -> str:
+    """The user name of operator ``name`` (``operator-<name>``).
+
+    Raises:
+        InputError: if ``name`` is not a plain name.
+    """
+    from shared.errors import InputError
+
+    try:
+        return OPERATOR_USER_PREFIX + _check_name(name)
+    except ValueError as exc:
+        raise InputError("operator", str(exc), "name operators with plain names") from None
+
+
+class AccessPolicy(BaseModel):
+    """What the router allows beyond the fixed roles: robots, operators and their experiments.
+
+    Built from ``GAITPREF_ROUTER_ACCESS='{"operators": {"alice": ["amber-2026-01"]}}'`` or a
+    JSON file (``gaitpref router --access-policy``).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    #: Robot ids whose keys the roles may use; ``"*"`` = every robot id.
+    robot_ids: list[RobotIdPattern] = Field(default_factory=lambda: ["*"], min_length=1)
+    #: Operator name -> the experiment ids that operator may send preferences for.
+    operators: dict[PlainName, list[PlainName]] = Field(default_factory=dict)
+
+
+def _rule(
+    rule_id: str, flows: list[str], messages: list[str], key_exprs: list[str]
+) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": flows,
+        "messages": messages,
+        "key_exprs": sorted(set(key_exprs)),
+    }
+
+
+def _robot_keys(robot_ids: list[str], leaf: str) -> list[str]:
+    assert leaf in keys.ROBOT_LEAVES, leaf
+    return [f"{keys.ROBOTS_PREFIX}/{rid}/{leaf}" for rid in robot_ids]
+
+
+def _experiment_keys(experiment_ids: list[str], leaf: str) -> list[str]:
+    assert leaf in keys.EXPERIMENT_LEAVES, leaf
+    return [f"{keys.EXPERIMENTS_PREFIX}/{eid}/{leaf}" for eid in experiment_ids]
+
+
+def access_control(policy: AccessPolicy) -> dict[str, Any]:
+    """The router's ``access_control`` configuration (zenoh 1.x JSON) for ``policy``.
+
+    Returns:
+        A JSON-serializable mapping for ``Config.insert_json5("access_control", ...)``.
+    """
+    rids = policy.robot_ids
+    everything = f"{keys.ZENOH_PREFIX}/**"
+    rules = [
+        # Observing: subscriptions, queries, liveliness watches (ingress) and what the router
+        # delivers to the observer (egress). Publishing is granted per role below.
+        _rule("observe-requests", ["ingress"],
+              ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query",
+               "query"], [everything]),
+        _rule("observe-deliveries", ["egress"], ["put", "reply", "liveliness_token"],
+              [everything]),
+    ]
+    policies: list[dict[str, Any]] = [
+        {"id": "observers", "rules": ["observe-requests", "observe-deliveries"],
+         "subjects": ["authenticated"]},
+    ]
+    grants: dict[str, list[str]] = {}
+
+    def grant(user: str, rule: dict[str, Any]) -> None:
+        rules.append(rule)
+        grants.setdefault(user, []).append(rule["id"])
+
+    for user in (LEARNER_USER, BRIDGE_USER, ROBOT_USER):
+        puts = [k for leaf, who in ROBOT_LEAF_PUBLISHERS.items() if user in who
+                for k in _robot_keys(rids, leaf)]
+        if user == LEARNER_USER:
+            puts += [k for leaf in EXPERIMENT_LEARNER_LEAVES
+                     for k in _experiment_keys(["*"], leaf)]
+        if user in ESTOP_PUBLISHERS:
+            puts += _robot_keys(rids, keys.ESTOP_LEAF)
+        grant(user, _rule(f"{user}-put", ["ingress"], ["put"], puts))
+        tokens = [k for leaf, who in ROBOT_TOKEN_OWNERS.items() if who == user
+                  for k in _robot_keys(rids, leaf)]
+        if tokens:
+            grant(user, _rule(f"{user}-tokens", ["ingress"], ["liveliness_token"], tokens))
+        answers = [k for leaf, who in ROBOT_QUERYABLE_OWNERS.items() if who == user
+                   for k in _robot_keys(rids, leaf)]
+        if user == LEARNER_USER:
+            answers += _experiment_keys(["*"], keys.EXPERIMENT_STATE_LEAF)
+        if answers:
+            grant(user, _rule(f"{user}-queryables", ["ingress"],
+                              ["declare_queryable", "reply"], answers))
+            grant(user, _rule(f"{user}-queries", ["egress"], ["query"], answers))
+
+    for name, experiment_ids in sorted(policy.operators.items()):
+        user = operator_user(name)
+        puts = _robot_keys(rids, keys.ESTOP_LEAF)
+        puts += _experiment_keys(experiment_ids, keys.EXPERIMENT_PREFERENCE_LEAF)
+        grant(user, _rule(f"{user}-put", ["ingress"], ["put"], puts))
+
+    subjects: list[dict[str, Any]] = [{"id": "authenticated"}]  # no property: every session
+    for user, rule_ids in grants.items():
+        subjects.append({"id": user, "usernames": [user]})
+        policies.append({"id": user, "rules": rule_ids, "subjects": [user]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
