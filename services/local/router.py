@@ -8,10 +8,12 @@ deployment is built locally. Endpoints are explicit and multicast scouting is of
 model (access control, authentication, TLS), and the settings override its mode, endpoints and
 scouting.
 
-``gaitpref router --check`` is the health check of a deployment: it opens a client session
+``gaitpref router --check`` (or, lighter for a container health check, ``python -m
+services.local.router --check``) is the health check of a deployment: it opens a client session
 against the router within ``timeout_s`` (the router's check) and, with ``--alive bridge`` or
 ``--alive robot``, also requires that robot's liveliness token (the bridge's and the robot
-controller's checks).
+controller's checks); with ``--experiment ID``, an answer of that experiment's state queryable
+(the experiment service's check).
 
 Environment: ``GAITPREF_ROUTER_*``, nested with ``__``, e.g.
 ``GAITPREF_ROUTER_ZENOH__LISTEN='["tcp/0.0.0.0:7447"]'``, ``GAITPREF_ROUTER_CONFIG_PATH``.
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Literal, cast
@@ -30,8 +33,7 @@ from pydantic import ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from shared import keys
-from shared.errors import InputError, ServiceUnavailableError
-from shared.transport import stop_on_signals
+from shared.errors import GaitprefError, InputError, ServiceUnavailableError
 from shared.zenoh_settings import DEFAULT_ENDPOINT, ZenohSettings, service_defaults
 
 if TYPE_CHECKING:
@@ -88,6 +90,8 @@ def run(*, settings: RouterSettings, stop: threading.Event | None = None) -> Non
     """Run the router until ``stop`` is set (or SIGTERM / Ctrl-C in the main thread)."""
     import zenoh
 
+    from shared.transport import stop_on_signals
+
     stop = stop or threading.Event()
     stop_on_signals(stop)
     with zenoh.open(router_config(settings)) as session:
@@ -102,6 +106,7 @@ def check(
     connect: list[str],
     alive: Literal["bridge", "robot"] | None = None,
     robot_id: str = "amber3m-sim",
+    experiment: str | None = None,
     timeout_s: float = 3.0,
 ) -> str:
     """Open a client session against the router and, if asked, find a liveliness token.
@@ -110,13 +115,14 @@ def check(
         connect: the router's endpoints.
         alive: also require the liveliness token of this robot's bridge or controller.
         robot_id: the robot of ``alive``.
+        experiment: also require an answer of this experiment service's state queryable.
         timeout_s: bound of the connection and of the liveliness query [s].
 
     Returns:
         What was found, one line.
 
     Raises:
-        ServiceUnavailableError: no router within ``timeout_s``, or no such token.
+        ServiceUnavailableError: no router within ``timeout_s``, no such token, or no answer.
     """
     import zenoh
 
@@ -136,18 +142,26 @@ def check(
     with session:
         routers = [str(z) for z in session.info.routers_zid()]
         found = f"router {', '.join(routers) or '?'} at {', '.join(connect)}"
-        if alive is None:
-            return found
-        key = keys.robot_key(robot_id, _ALIVE_LEAVES[alive])
-        tokens = [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s)
-                  if r.ok is not None]
-    if not tokens:
-        raise ServiceUnavailableError(
-            f"{found}: no liveliness token {key}. Fix: check that gaitpref "
-            f"{'bridge' if alive == 'bridge' else 'sim-robot (or the robot controller)'} runs "
-            f"for robot {robot_id} and connects to this router"
-        )
-    return f"{found}: {tokens[0]} alive"
+        if alive is not None:
+            key = keys.robot_key(robot_id, _ALIVE_LEAVES[alive])
+            tokens = [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s)
+                      if r.ok is not None]
+            if not tokens:
+                raise ServiceUnavailableError(
+                    f"{found}: no liveliness token {key}. Fix: check that gaitpref "
+                    f"{'bridge' if alive == 'bridge' else 'sim-robot (or the robot controller)'}"
+                    f" runs for robot {robot_id} and connects to this router"
+                )
+            found += f": {tokens[0]} alive"
+        if experiment is not None:
+            key = keys.experiment_key(experiment, keys.EXPERIMENT_STATE_LEAF)
+            if not any(r.ok is not None for r in session.get(key, timeout=timeout_s)):
+                raise ServiceUnavailableError(
+                    f"{found}: no answer on {key}. Fix: check that gaitpref experiment run "
+                    f"--id {experiment} runs and connects to this router"
+                )
+            found += f": experiment {experiment} answers"
+    return found
 
 
 def router(
@@ -171,6 +185,9 @@ def router(
     robot_id: Annotated[str, typer.Option("--robot-id", help="--check: robot of --alive")] = (
         "amber3m-sim"
     ),
+    experiment: Annotated[
+        str | None, typer.Option("--experiment", help="--check: also query this experiment")
+    ] = None,
     timeout_s: Annotated[float, typer.Option("--timeout-s", min=0.1)] = 3.0,
 ) -> None:
     """Run the zenoh router every gaitpref session joins (until SIGTERM), or check it."""
@@ -179,7 +196,7 @@ def router(
             raise InputError("--alive", f"is {alive!r}", "pass bridge or robot")
         typer.echo(check(connect=connect or [DEFAULT_ENDPOINT],
                          alive=cast(Literal["bridge", "robot"] | None, alive),
-                         robot_id=robot_id, timeout_s=timeout_s))
+                         robot_id=robot_id, experiment=experiment, timeout_s=timeout_s))
         return
     overrides: dict[str, object] = {}
     if listen:
@@ -200,3 +217,25 @@ def router(
 def register(app: typer.Typer) -> None:
     """Add ``gaitpref router`` to the project's CLI."""
     app.command("router")(router)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.local.router [--check ...]``: the command alone, without the CLI's
+    other commands to import (health checks run often); 0 = success, 1 = error, 2 = usage."""
+    import click
+
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app.command()(router)
+    try:
+        app(args=argv, standalone_mode=False)
+    except GaitprefError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except click.ClickException as exc:
+        exc.show(file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

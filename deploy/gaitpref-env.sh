@@ -1,0 +1,31 @@
+#!/bin/sh
+# Container entry point: secrets come from files, never from the command line.
+# For every variable GAITPREF_<NAME>_FILE=<path> it exports GAITPREF_<NAME> with the file's
+# content (trailing newline stripped), then runs its arguments. E.g. compose mounts the Redis
+# password as /run/secrets/redis_password and sets GAITPREF_REDIS_PASSWORD_FILE to it.
+set -eu
+for var in $(env | sed -n 's/^\(GAITPREF_[A-Z0-9_]*\)_FILE=.*/\1/p'); do
+  eval "path=\${${var}_FILE}"
+  if [ ! -r "$path" ]; then
+    echo "gaitpref-env: ${var}_FILE=$path is not a readable file" \
+      "(mount the secret there, readable by uid $(id -u))" >&2
+    exit 78
+  fi
+  value="$(cat "$path")"
+  export "$var=$value"
+  unset "${var}_FILE"
+done
+# Until every Redis client takes GAITPREF_REDIS_PASSWORD (issue 8, RedisSettings), the
+# experiment store gets it in its URL, in the environment only.
+if [ -n "${GAITPREF_REDIS_PASSWORD:-}" ] && [ -n "${GAITPREF_EXPERIMENT_REDIS_URL:-}" ]; then
+  case "$GAITPREF_EXPERIMENT_REDIS_URL" in
+    redis://*@*|rediss://*@*) ;;
+    redis://*|rediss://*)
+      scheme="${GAITPREF_EXPERIMENT_REDIS_URL%%://*}"
+      rest="${GAITPREF_EXPERIMENT_REDIS_URL#*://}"
+      pw="$(python3 -c 'import os, urllib.parse; print(urllib.parse.quote(os.environ["GAITPREF_REDIS_PASSWORD"], safe=""))')"
+      export GAITPREF_EXPERIMENT_REDIS_URL="$scheme://:$pw@$rest"
+      ;;
+  esac
+fi
+exec "$@"

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Build the local Debian bookworm base image (default local/debian:bookworm) with debootstrap,
+# for machines that reach Debian's mirror but no container registry (CI). Skipped when the image
+# exists already. Usage: scripts/docker-base-image.sh [IMAGE]   (root; needs debootstrap, docker)
+# The mirror is the one apt already uses here, or $DEBIAN_MIRROR.
+set -euo pipefail
+image="${1:-local/debian:bookworm}"
+if docker image inspect "$image" >/dev/null 2>&1; then
+  echo "base image $image exists: debootstrap skipped"
+  exit 0
+fi
+mirror="${DEBIAN_MIRROR:-}"
+if [ -z "$mirror" ]; then
+  # deb822 (URIs: ...) or one-line (deb URL bookworm ...) sources, the first Debian main mirror
+  mirror="$(grep -rhsE '^(URIs:|deb )' /etc/apt/sources.list /etc/apt/sources.list.d/ \
+    | grep -oE 'https?://[^ ]*/debian/?( |$)' | head -n1 | tr -d ' ')" || true
+fi
+mirror="${mirror:-http://deb.debian.org/debian}"
+command -v debootstrap >/dev/null 2>&1 || {
+  echo "debootstrap not found: apt-get install -y --no-install-recommends debootstrap" >&2
+  exit 1
+}
+rootfs="$(mktemp -d /tmp/gaitpref-rootfs.XXXXXX)"
+trap 'rm -rf "$rootfs"' EXIT
+echo "debootstrap bookworm from $mirror into $rootfs"
+debootstrap --variant=minbase bookworm "$rootfs" "$mirror" >"$rootfs.log" 2>&1 || {
+  tail -n 30 "$rootfs.log" >&2
+  exit 1
+}
+rm -f "$rootfs.log"
+tar -C "$rootfs" -c . | docker import - "$image" >/dev/null
+echo "base image $image imported"
