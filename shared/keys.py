@@ -4,6 +4,8 @@ from __future__ import annotations
 
 # ---- Celery / Redis (optimizer workers, gait cache) ----------------------------------------
 SOLVE_QUEUE = "gaitpref.solve"
+#: Registered name of the one optimizer task; clients publish it by name (Celery ``send_task``).
+SOLVE_TASK_NAME = "gaitpref.solve_gait"
 CACHE_PREFIX = "gaitpref:gait"
 
 # ---- zenoh (robot bridge, preferences) ------------------------------------------------------

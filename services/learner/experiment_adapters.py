@@ -2,9 +2,10 @@
 
 :class:`CelerySolveClient` implements :class:`services.learner.experiment.SolveClient` with
 :func:`services.optimizer_worker.client.submit_batch`: cached gaits come back at once, the rest
-are solved by the worker pool as one Celery group. The gait id of a solve is its gait-cache key
-(:class:`services.optimizer_worker.cache.GaitCache`), so the record names every gait without
-copying it. The robot side needs no adapter: :class:`services.robot_bridge.client.RobotClient`
+are solved by the worker pool (tasks sent by name from a light client app). The gait id of a
+solve is its gait-cache key (:func:`services.optimizer_worker.client.gait_cache`), so the record
+names every gait without copying it. Only the optimizer's client API is imported here.
+The robot side needs no adapter: :class:`shared.robot_client.RobotClient`
 is a :class:`services.learner.experiment.TrialRunner`.
 """
 
@@ -12,13 +13,14 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 
-import redis
-
 from services.learner.experiment import SolvedGait
-from services.optimizer_worker.cache import GaitCache
-from services.optimizer_worker.celery_app import make_app
-from services.optimizer_worker.client import BatchHandle, submit_batch
-from services.optimizer_worker.settings import WorkerSettings
+from services.optimizer_worker.client import (
+    BatchHandle,
+    gait_cache,
+    make_client_app,
+    submit_batch,
+)
+from services.optimizer_worker.settings import OptimizerClientSettings
 from shared.action_space import ActionSpace
 from shared.robot_model import AmberParams
 
@@ -47,15 +49,16 @@ class CelerySolveClient:
     """Solve client over the Celery optimizer workers.
 
     Args:
-        settings: the workers' settings (broker, backend, cache, solver options: the requests
-            carry ``settings.solver_options``, which must be the workers' to use their NLP).
+        settings: the workers' connection settings (broker, backend, cache, solver options: the
+            requests carry ``settings.solver_options``, which must be the workers' to use their
+            NLP).
         space: the action space (bounds checked, cache keys scaled).
         params: the robot model (keys the cache); None = the default AMBER-3M.
     """
 
     def __init__(
         self,
-        settings: WorkerSettings,
+        settings: OptimizerClientSettings,
         *,
         space: ActionSpace | None = None,
         params: AmberParams | None = None,
@@ -63,11 +66,8 @@ class CelerySolveClient:
         self.settings = settings
         self.space = space or ActionSpace.paper_default()
         self.params = params or AmberParams()
-        self.app = make_app(settings)
-        url = settings.resolved_cache_url
-        self._cache = GaitCache(
-            redis.Redis.from_url(url, **settings.redis_client_kwargs(url)), space=self.space
-        )
+        self.app = make_client_app(settings)
+        self._cache = gait_cache(settings, space=self.space)
 
     def gait_id(self, action: Sequence[float]) -> str:
         """The gait-cache id a successful solve of ``action`` is stored under."""

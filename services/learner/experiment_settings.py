@@ -1,9 +1,13 @@
 """Settings of the experiment service (``gaitpref experiment run``), pydantic-settings.
 
-Environment variables ``GAITPREF_EXPERIMENT_*`` (lists as JSON, e.g.
-``GAITPREF_EXPERIMENT_CONNECT='["tcp/127.0.0.1:7447"]'``); the optimizer workers' own settings
-(broker, solver options: ``GAITPREF_BROKER_URL``, ``GAITPREF_SOLVER_OPTIONS``) come from
-:class:`services.optimizer_worker.settings.WorkerSettings`. Topology: the service joins the robot
+Environment variables ``GAITPREF_EXPERIMENT_*``, nested fields with ``__``, lists as JSON, e.g.
+``GAITPREF_EXPERIMENT_ZENOH__CONNECT='["tcp/127.0.0.1:7447"]'`` (the nested ``zenoh`` field is
+:class:`shared.zenoh_settings.ZenohSettings`); the Redis of the records is the nested ``redis``
+(:class:`shared.redis_client.RedisSettings`, e.g. ``GAITPREF_EXPERIMENT_REDIS__URL``), the
+optimizer workers the service sends solves to the nested ``optimizer``
+(:class:`services.optimizer_worker.settings.OptimizerClientSettings`: broker, backend, cache,
+solver options, e.g. ``GAITPREF_EXPERIMENT_OPTIMIZER__REDIS__URL``,
+``GAITPREF_EXPERIMENT_OPTIMIZER__CACHE_URL``). Topology: the service joins the robot
 bridge's zenoh router as a client (explicit endpoint, multicast scouting off), like the operator
 clients that send preferences.
 """
@@ -12,28 +16,31 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services.optimizer_worker.settings import WorkerSettings
-from services.robot_bridge.settings import ZenohSettings
+from services.optimizer_worker.settings import OptimizerClientSettings
+from shared.redis_client import RedisSettings
 from shared.schemas.experiment import ExperimentConfig, ExperimentId
+from shared.zenoh_settings import ZenohSettings, service_defaults
+
+#: The service joins the robot bridge's router as a client.
+EXPERIMENT_ZENOH = ZenohSettings.client()
 
 
 class ExperimentSettings(BaseSettings):
     """The experiment service."""
 
-    model_config = SettingsConfigDict(env_prefix="GAITPREF_EXPERIMENT_", extra="forbid")
+    model_config = SettingsConfigDict(
+        env_prefix="GAITPREF_EXPERIMENT_", env_nested_delimiter="__", extra="forbid"
+    )
 
     experiment_id: ExperimentId = "default"
-    #: Redis of the experiment records.
-    redis_url: str = "redis://127.0.0.1:6379/0"
-    #: Broker of the optimizer workers (None = ``GAITPREF_BROKER_URL`` / its default).
-    broker_url: str | None = None
-    mode: Literal["peer", "client", "router"] = "client"
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    multicast_scouting: bool = False
+    #: Redis of the experiment records (``redis_url=`` is accepted for ``redis.url``).
+    redis: RedisSettings = RedisSettings()
+    #: The optimizer workers (``broker_url=`` is accepted for ``optimizer.redis.url``).
+    optimizer: OptimizerClientSettings = OptimizerClientSettings()
+    zenoh: Annotated[ZenohSettings, service_defaults(EXPERIMENT_ZENOH)] = EXPERIMENT_ZENOH
     robot_id: Annotated[str, Field(min_length=1, max_length=64)] = "amber3m-sim"
     n_per_iteration: Annotated[int, Field(ge=2, le=26)] = 2
     random_seed: int = 0
@@ -44,13 +51,6 @@ class ExperimentSettings(BaseSettings):
     trial_timeout_s: Annotated[float, Field(gt=0)] = 300.0
     presolve_next: bool = False
 
-    @property
-    def zenoh(self) -> ZenohSettings:
-        return ZenohSettings(
-            mode=self.mode, listen=self.listen, connect=self.connect,
-            multicast_scouting=self.multicast_scouting,
-        )
-
     def experiment_config(self) -> ExperimentConfig:
         """The configuration of a new experiment (a stored one keeps its own)."""
         return ExperimentConfig(
@@ -60,8 +60,20 @@ class ExperimentSettings(BaseSettings):
             trial_timeout_s=self.trial_timeout_s, presolve_next=self.presolve_next,
         )
 
-    def worker_settings(self, **overrides: Any) -> WorkerSettings:
-        """The optimizer workers' settings (environment), with this service's broker."""
-        if self.broker_url is not None:
-            overrides.setdefault("broker_url", self.broker_url)
-        return WorkerSettings(**overrides)
+    @model_validator(mode="before")
+    @classmethod
+    def _fold_flat_urls(cls, data: Any) -> Any:
+        """``redis_url`` -> ``redis.url``, ``broker_url`` -> ``optimizer.redis.url``."""
+        if not isinstance(data, dict) or not {"redis_url", "broker_url"} & data.keys():
+            return data
+        data = dict(data)
+        for flat, nested, model, name in (
+            ("redis_url", "redis", RedisSettings, "url"),
+            ("broker_url", "optimizer", OptimizerClientSettings, "broker_url"),
+        ):
+            if flat in data:
+                value = data.get(nested, {})
+                value = dict(value.model_dump() if isinstance(value, model) else value)
+                value[name] = data.pop(flat)
+                data[nested] = value
+        return data

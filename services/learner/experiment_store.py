@@ -11,30 +11,28 @@ Layout (prefixes in :mod:`shared.keys`):
 Every write is one ``MULTI``/``EXEC`` transaction under ``WATCH`` of the record key with a
 revision check (optimistic concurrency): the stored revision must be the one the writer read,
 so two services never interleave their writes to one experiment, and a write either lands whole
-or not at all. Redis errors are retried with backoff for ``connect_timeout_s`` and then raised as
-:class:`shared.errors.ServiceUnavailableError`.
+or not at all. The client comes from :func:`shared.redis_client.redis_client`: redis-py's
+``Retry`` retries each command with backoff, and the same ``Retry`` runs each whole transaction
+again on a connection error (redis-py does not retry a command under ``WATCH``); a Redis still
+unreachable after that is raised as :class:`shared.errors.ServiceUnavailableError`.
 """
 
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import redis
+from redis.backoff import NoBackoff
+from redis.retry import Retry
 
 from shared.errors import GaitprefError, ServiceUnavailableError
 from shared.keys import EXPERIMENT_INDEX_KEY, EXPERIMENT_RECORD_PREFIX
+from shared.redis_client import TRANSIENT_REDIS_ERRORS, RedisSettings, redis_client
 from shared.schemas.experiment import ExperimentRecord
 
 T = TypeVar("T")
-
-_TRANSIENT: tuple[type[Exception], ...] = (
-    redis.ConnectionError,
-    redis.TimeoutError,
-    redis.BusyLoadingError,
-)
 
 
 class StaleRecordError(GaitprefError):
@@ -45,10 +43,11 @@ class ExperimentStore:
     """Experiment records in Redis.
 
     Args:
-        client: a ``redis.Redis`` (bytes or decoded responses).
+        client: a ``redis.Redis`` (bytes or decoded responses), best from
+            :func:`shared.redis_client.redis_client` (timeouts and ``Retry``); a client without
+            a ``Retry`` is not retried.
         prefix: key prefix of the records.
-        connect_timeout_s: how long to retry an unreachable Redis [s].
-        sleep: sleep function (injectable for tests).
+        index_key: key of the set of experiment ids.
     """
 
     def __init__(
@@ -57,19 +56,21 @@ class ExperimentStore:
         *,
         prefix: str = EXPERIMENT_RECORD_PREFIX,
         index_key: str = EXPERIMENT_INDEX_KEY,
-        connect_timeout_s: float = 10.0,
-        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self.client = client
         self.prefix = prefix
         self.index_key = index_key
-        self.connect_timeout_s = connect_timeout_s
-        self._sleep = sleep
+        self._retry: Retry = client.get_retry() or Retry(NoBackoff(), 0)
+
+    @classmethod
+    def from_settings(cls, settings: RedisSettings, **kwargs: Any) -> ExperimentStore:
+        """A store over :func:`shared.redis_client.redis_client` of ``settings``."""
+        return cls(redis_client(settings), **kwargs)
 
     @classmethod
     def from_url(cls, url: str, **kwargs: Any) -> ExperimentStore:
-        client = redis.Redis.from_url(url, socket_timeout=5.0, socket_connect_timeout=2.0)
-        return cls(client, **kwargs)
+        """A store over the Redis at ``url`` (default timeouts and retries)."""
+        return cls.from_settings(RedisSettings(url=url), **kwargs)
 
     # ---- keys ------------------------------------------------------------------------------
     def record_key(self, experiment_id: str) -> str:
@@ -78,37 +79,32 @@ class ExperimentStore:
     def log_key(self, experiment_id: str) -> str:
         return f"{self.prefix}:{experiment_id}:log"
 
-    # ---- retries ---------------------------------------------------------------------------
-    def _retry(self, fn: Callable[[], T], what: str) -> T:
-        deadline = time.monotonic() + self.connect_timeout_s
-        delay = 0.05
-        while True:
-            try:
-                return fn()
-            except _TRANSIENT as exc:
-                if time.monotonic() + delay > deadline:
-                    raise ServiceUnavailableError(
-                        f"experiment store ({what}): Redis unreachable for "
-                        f"{self.connect_timeout_s:g} s ({exc}). Fix: start redis-server or "
-                        "check --redis / GAITPREF_EXPERIMENT_REDIS_URL"
-                    ) from exc
-                self._sleep(delay)
-                delay = min(1.0, delay * 2)
+    # ---- errors --------------------------------------------------------------------------
+    def _call(self, fn: Callable[[], T], what: str) -> T:
+        """``fn()``; a Redis unreachable through the client's retries is reported as
+        :class:`ServiceUnavailableError`."""
+        try:
+            return fn()
+        except TRANSIENT_REDIS_ERRORS as exc:
+            raise ServiceUnavailableError(
+                f"experiment store ({what}): Redis unreachable ({exc}). Fix: start redis-server "
+                "or check --redis / GAITPREF_EXPERIMENT_REDIS__URL"
+            ) from exc
 
     # ---- reading ---------------------------------------------------------------------------
     def load(self, experiment_id: str) -> ExperimentRecord | None:
         """The stored record, or None if the experiment does not exist."""
-        raw = self._retry(lambda: self.client.get(self.record_key(experiment_id)), "load")
+        raw = self._call(lambda: self.client.get(self.record_key(experiment_id)), "load")
         return None if raw is None else ExperimentRecord.model_validate_json(raw)
 
     def ids(self) -> list[str]:
         """Every stored experiment id, sorted."""
-        raw = self._retry(lambda: self.client.smembers(self.index_key), "ids")
+        raw = self._call(lambda: self.client.smembers(self.index_key), "ids")
         return sorted(v.decode() if isinstance(v, bytes) else str(v) for v in raw)
 
     def log(self, experiment_id: str) -> list[dict[str, Any]]:
         """The experiment's append-only log (received payloads, rejections), oldest first."""
-        raw = self._retry(lambda: self.client.lrange(self.log_key(experiment_id), 0, -1), "log")
+        raw = self._call(lambda: self.client.lrange(self.log_key(experiment_id), 0, -1), "log")
         return [json.loads(v) for v in raw]
 
     # ---- writing ---------------------------------------------------------------------------
@@ -123,7 +119,7 @@ class ExperimentStore:
 
         Raises:
             StaleRecordError: the stored revision differs (someone else wrote in between).
-            ServiceUnavailableError: Redis unreachable for ``connect_timeout_s``.
+            ServiceUnavailableError: Redis unreachable through the client's retries.
         """
         new = record.model_copy(update={"revision": record.revision + 1})
         key = self.record_key(record.experiment_id)
@@ -145,13 +141,19 @@ class ExperimentStore:
             if entries:
                 pipe.rpush(self.log_key(record.experiment_id), *entries)
 
-        self._retry(lambda: self.client.transaction(txn, key), "save")
+        # The whole WATCH/MULTI/EXEC again on a connection error, with the client's backoff.
+        self._call(
+            lambda: self._retry.call_with_retry(
+                lambda: self.client.transaction(txn, key), lambda _error: None
+            ),
+            "save",
+        )
         return new
 
     def append_log(self, experiment_id: str, entry: dict[str, Any]) -> None:
         """Append one entry to the experiment's log (no record change)."""
         text = json.dumps(entry)
-        self._retry(lambda: self.client.rpush(self.log_key(experiment_id), text), "log")
+        self._call(lambda: self.client.rpush(self.log_key(experiment_id), text), "log")
 
     def delete(self, experiment_id: str) -> None:
         """Remove an experiment and its log."""
@@ -162,4 +164,4 @@ class ExperimentStore:
             pipe.srem(self.index_key, experiment_id)
             pipe.execute()
 
-        self._retry(drop, "delete")
+        self._call(drop, "delete")

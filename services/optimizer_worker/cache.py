@@ -29,14 +29,8 @@ import redis
 
 from shared.action_space import ActionSpace
 from shared.keys import CACHE_PREFIX
+from shared.redis_client import TRANSIENT_REDIS_ERRORS
 from shared.schemas.gait import GaitResult, WarmStart
-
-#: Transient Redis errors: worth a retry, never a reason to fail a gait.
-TRANSIENT_REDIS_ERRORS: tuple[type[Exception], ...] = (
-    redis.exceptions.ConnectionError,
-    redis.exceptions.TimeoutError,
-    redis.exceptions.BusyLoadingError,
-)
 
 _RELEASE_LUA = """
 if redis.call('get', KEYS[1]) == ARGV[1] then return redis.call('del', KEYS[1]) end
@@ -308,23 +302,16 @@ class GaitCache:
             if clock() >= deadline_s:
                 raise LockBusyError(key.lock, self.lock_holder(key))
 
-    def _store_solved(self, key: CacheKey, result: GaitResult, *, attempts: int = 4) -> None:
-        """Count and store a fresh solve; a few local retries on a Redis hiccup.
+    def _store_solved(self, key: CacheKey, result: GaitResult) -> None:
+        """Count and store a fresh solve.
 
-        A solve costs seconds: it is not thrown away because Redis blinked. If Redis stays away
+        A solve costs seconds: it is not thrown away because Redis blinked (a client from
+        :func:`shared.redis_client.redis_client` retries a hiccup itself). If Redis stays away
         the result is returned uncached (the task's result backend retries on its own).
         """
-        delay = 0.2
-        for attempt in range(attempts):
-            try:
-                self.record_solve(key)
-                self.put(result)
-                return
-            except TRANSIENT_REDIS_ERRORS:
-                if attempt == attempts - 1:
-                    return
-                time.sleep(delay)
-                delay *= 2
+        with contextlib.suppress(*TRANSIENT_REDIS_ERRORS):
+            self.record_solve(key)
+            self.put(result)
 
     def _solve_locked(
         self,

@@ -1,16 +1,21 @@
 """Learner-side client of the optimizer workers: submit a batch of actions, collect the gaits.
 
-:func:`submit_batch` serves what the gait cache already holds at once and sends the rest as one
-Celery group; the returned :class:`BatchHandle` yields the gaits as they complete (with a progress
+:func:`submit_batch` serves what the gait cache already holds at once and sends the rest to the
+solve queue; the returned :class:`BatchHandle` yields the gaits as they complete (with a progress
 callback), returns them in submission order, waits with a timeout and cancels a stale batch.
 
-The client never hangs on a dead Redis: every Redis call has a socket timeout, an unreachable
-Redis is retried with exponential backoff for ``WorkerSettings.connect_timeout_s`` and then
-reported as :class:`shared.errors.ServiceUnavailableError`, and every wait has a deadline
+The client never hangs on a dead Redis: every Redis client comes from
+:func:`shared.redis_client.redis_client` (socket timeouts, redis-py's ``Retry`` with exponential
+backoff for ``RedisSettings.retry_budget_s``), every publish uses Celery's own retry policy for
+the same budget, a Redis that stays unreachable is reported as
+:class:`shared.errors.ServiceUnavailableError`, and every wait has a deadline
 (:class:`shared.errors.BatchTimeoutError`). If the broker restarts mid-batch (its ``run_id``
-changes, or it was unreachable for a while) the tasks not yet finished are published again with
-the same task ids: a broker without persistence has lost them, and a duplicate of a task that
-did survive is served by the cache's single flight, not solved twice.
+changes) the tasks not yet finished are published again with the same task ids: a broker
+without persistence has lost them, and a duplicate of a task that did survive is served by the
+cache's single flight, not solved twice.
+
+Tasks are published by name (``send_task`` of :data:`shared.keys.SOLVE_TASK_NAME`) from a light
+client app (:func:`make_client_app`: broker and backend only, no task module, no worker signal).
 """
 
 from __future__ import annotations
@@ -20,26 +25,109 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import redis
-from celery import Celery, group
+from celery import Celery
 from kombu.exceptions import OperationalError
 
-from services.optimizer_worker.cache import TRANSIENT_REDIS_ERRORS, GaitCache
-from services.optimizer_worker.celery_app import SOLVE_TASK_NAME, make_app
-from services.optimizer_worker.settings import WorkerSettings
+from services.optimizer_worker.cache import GaitCache
+from services.optimizer_worker.settings import OptimizerClientSettings, WorkerSettings
 from shared.action_space import ActionSpace
 from shared.errors import BatchTimeoutError, ServiceUnavailableError
+from shared.keys import SOLVE_QUEUE, SOLVE_TASK_NAME
+from shared.redis_client import TRANSIENT_REDIS_ERRORS, redis_client
 from shared.robot_model import AmberParams
 from shared.schemas.gait import GaitRequest, GaitResult, SolverOptions
 
-T = TypeVar("T")
-
 _UNAVAILABLE_ERRORS: tuple[type[Exception], ...] = (*TRANSIENT_REDIS_ERRORS, OperationalError)
 _PENDING_STATES = frozenset({"PENDING", "RECEIVED", "STARTED", "RETRY"})
+
+
+def client_config(settings: OptimizerClientSettings) -> dict[str, Any]:
+    """Celery configuration of a client of the workers: broker, result backend, routes.
+
+    The workers' :func:`services.optimizer_worker.celery_app.celery_config` extends it.
+    """
+    rs = settings.redis
+    broker_url = settings.resolved_broker_url
+    backend_url = settings.resolved_result_backend_url
+    timeouts = {
+        # A publish to a vanished broker fails instead of waiting forever on a dead socket.
+        "socket_timeout": rs.socket_timeout_s,
+        "socket_connect_timeout": rs.socket_connect_timeout_s,
+    }
+    conf: dict[str, Any] = {
+        "broker_url": broker_url,
+        "result_backend": backend_url,
+        "broker_transport_options": {
+            **timeouts,
+            "socket_keepalive": True,
+            "health_check_interval": 10,
+            "retry_on_timeout": True,
+        },
+        "result_backend_transport_options": {
+            **timeouts,
+            "retry_policy": {"max_retries": 5, "interval_start": 0.2, "interval_step": 0.5},
+        },
+        "broker_connection_retry_on_startup": True,
+        "task_serializer": "json",
+        "result_serializer": "json",
+        "accept_content": ["json"],
+        "result_accept_content": ["json"],
+        "task_default_queue": SOLVE_QUEUE,
+        "task_routes": {SOLVE_TASK_NAME: {"queue": SOLVE_QUEUE}},
+    }
+    broker_ssl = rs.ssl_options(broker_url)
+    if broker_ssl is not None:
+        conf["broker_use_ssl"] = broker_ssl
+    backend_ssl = rs.ssl_options(backend_url)
+    if backend_ssl is not None:
+        conf["redis_backend_use_ssl"] = backend_ssl
+    return conf
+
+
+def make_client_app(settings: OptimizerClientSettings) -> Celery:
+    """A Celery app that only publishes to the workers and reads their results.
+
+    Raises:
+        InputError: ``settings`` is an unsafe deployed profile (see
+            :meth:`OptimizerClientSettings.check_safe`).
+    """
+    settings.check_safe()
+    app = Celery("gaitpref-client", set_as_current=False)
+    app.conf.update(client_config(settings))
+    app.gaitpref_settings = settings
+    return app
+
+
+def _publish_retry_policy(settings: OptimizerClientSettings) -> dict[str, float]:
+    """kombu's publish retry policy: 0 s, then 0.2 s more per attempt up to 1 s, for
+    ``retry_budget_s``."""
+    start, step, cap = 0.0, 0.2, 1.0
+    retries, waited = 0, 0.0
+    while waited < settings.redis.retry_budget_s:
+        waited += min(cap, start + retries * step)
+        retries += 1
+    return {
+        "max_retries": retries, "interval_start": start, "interval_step": step,
+        "interval_max": cap,
+    }
+
+
+@contextlib.contextmanager
+def _reachable(what: str, settings: OptimizerClientSettings) -> Iterator[None]:
+    """Report a Redis that stayed unreachable through redis-py's / kombu's retries."""
+    try:
+        yield
+    except _UNAVAILABLE_ERRORS as exc:
+        raise ServiceUnavailableError(
+            f"{what}: Redis unreachable for {settings.redis.retry_budget_s:g} s ({exc}). Fix: "
+            "start redis-server or check GAITPREF_BROKER_URL / GAITPREF_RESULT_BACKEND_URL "
+            "and the password"
+        ) from exc
 
 
 @dataclass(frozen=True)
@@ -70,56 +158,23 @@ ProgressCallback = Callable[[GaitOutcome, int, int], None]
 """``callback(outcome, n_done, n_total)``, called once per gait as it completes."""
 
 
-class _Backoff:
-    """Retry ``fn`` on transient Redis errors with exponential backoff, for ``budget_s``."""
-
-    def __init__(
-        self,
-        *,
-        budget_s: float,
-        what: str,
-        clock: Callable[[], float],
-        sleep: Callable[[float], None],
-    ) -> None:
-        self.budget_s = budget_s
-        self.what = what
-        self.clock = clock
-        self.sleep = sleep
-
-    def __call__(self, fn: Callable[[], T], *, deadline: float | None = None) -> T:
-        start = self.clock()
-        limit = start + self.budget_s if deadline is None else min(start + self.budget_s, deadline)
-        delay = 0.05
-        while True:
-            try:
-                return fn()
-            except _UNAVAILABLE_ERRORS as exc:
-                now = self.clock()
-                if now + delay > limit:
-                    raise ServiceUnavailableError(
-                        f"{self.what}: Redis unreachable for {now - start:.1f} s ({exc}). Fix: "
-                        "start redis-server or check GAITPREF_BROKER_URL / "
-                        "GAITPREF_RESULT_BACKEND_URL and the password"
-                    ) from exc
-                self.sleep(delay)
-                delay = min(2.0, delay * 2)
+_CLIENTS: dict[tuple[str, Any], redis.Redis] = {}
 
 
-_CLIENTS: dict[str, redis.Redis] = {}
-
-
-def _redis(url: str, settings: WorkerSettings) -> redis.Redis:
+def _redis(url: str, settings: OptimizerClientSettings) -> redis.Redis:
     """A Redis client for ``url``, shared by the batches of this process (its pool reconnects)."""
-    client = _CLIENTS.get(url)
+    key = (url, settings.redis)
+    client = _CLIENTS.get(key)
     if client is None:
-        client = redis.Redis.from_url(
-            url,
-            socket_timeout=5.0,
-            socket_connect_timeout=2.0,
-            **settings.redis_client_kwargs(url),
-        )
-        _CLIENTS[url] = client
+        client = _CLIENTS[key] = redis_client(settings.redis, url)
     return client
+
+
+def gait_cache(
+    settings: OptimizerClientSettings, *, space: ActionSpace | None = None
+) -> GaitCache:
+    """The workers' gait cache (read side: cache hits, gait ids), over this process's client."""
+    return GaitCache(_redis(settings.resolved_cache_url, settings), space=space)
 
 
 class BatchHandle:
@@ -129,7 +184,7 @@ class BatchHandle:
         self,
         *,
         app: Celery,
-        settings: WorkerSettings,
+        settings: OptimizerClientSettings,
         requests: Sequence[GaitRequest],
         task_ids: Sequence[str | None],
         done: dict[int, GaitOutcome],
@@ -152,12 +207,8 @@ class BatchHandle:
         self._run_id = broker_run_id
         self._clock = clock
         self._sleep = sleep
-        self._backoff = _Backoff(
-            budget_s=settings.connect_timeout_s, what="gait batch", clock=clock, sleep=sleep
-        )
         self._cancelled = False
         self._last_broker_check = clock()
-        self._outage = False
         #: Times pending tasks were published again after a broker restart.
         self.resubmissions = 0
         self._pubsub: Any = None
@@ -212,52 +263,39 @@ class BatchHandle:
             exception=exc if isinstance(exc, BaseException) else None,
         )
 
-    def poll(self, *, deadline: float | None = None) -> list[GaitOutcome]:
+    def poll(self) -> list[GaitOutcome]:
         """Check once for finished gaits; return (and report) the newly finished ones."""
         pending = [i for i in self.pending if self.task_ids[i] is not None]
         if pending and not self._cancelled:
             backend = self.app.backend
             keys = [self._key_of[t] for i in pending if (t := self.task_ids[i]) is not None]
-            try:
+            with _reachable("gait batch", self.settings):
                 raws = self._backend_client.mget(keys)
-            except _UNAVAILABLE_ERRORS:
-                self._outage = True
-                raws = self._backoff(lambda: self._backend_client.mget(keys), deadline=deadline)
             for i, raw in zip(pending, raws, strict=True):
                 if raw is None:
                     continue
                 outcome = self._outcome_from_meta(i, backend.decode_result(raw))
                 if outcome is not None:
                     self._complete(outcome)
-            self._maybe_resubmit(deadline=deadline)
+            self._maybe_resubmit()
         return self._report_new()
 
-    def _maybe_resubmit(self, *, deadline: float | None) -> None:
+    def _maybe_resubmit(self) -> None:
+        """Publish the pending tasks again if the broker restarted (checked once a second)."""
         now = self._clock()
-        if not self._outage and now - self._last_broker_check < 1.0:
+        if now - self._last_broker_check < 1.0:
             return
         self._last_broker_check = now
-        run_id = self._backoff(lambda: _run_id(self._broker_client), deadline=deadline)
-        if not self._outage and run_id == self._run_id:
+        with _reachable("gait batch", self.settings):
+            run_id = _run_id(self._broker_client)
+        if run_id == self._run_id:
             return
-        self._outage = False
-        restarted = run_id != self._run_id
         self._run_id = run_id
-        if not restarted:
-            return
         pending = [i for i in self.pending if self.task_ids[i] is not None]
-        if not pending:
-            return
-        task = self.app.tasks[SOLVE_TASK_NAME]
-        for i in pending:
-            payload = self.requests[i].model_dump(mode="json")
-            tid = self.task_ids[i]
-
-            def publish(p: dict[str, Any] = payload, t: str | None = tid) -> Any:
-                return task.apply_async(args=[p], task_id=t, retry=False)
-
-            self._backoff(publish, deadline=deadline)
-        self.resubmissions += 1
+        if pending:
+            jobs = [(self.requests[i], self.task_ids[i]) for i in pending]
+            _publish(self.app, self.settings, jobs)
+            self.resubmissions += 1
 
     # ---- waiting -----------------------------------------------------------------------------
     def as_completed(self, *, timeout_s: float | None = None) -> Iterator[GaitOutcome]:
@@ -278,7 +316,7 @@ class BatchHandle:
                 or now - last_poll >= self.settings.poll_interval_s
             ):
                 # The backstop: notifications can be missed (a reconnect, a broker restart).
-                yield from self.poll(deadline=deadline)
+                yield from self.poll()
                 last_poll = now
             if len(self._reported) >= len(self.requests):
                 break
@@ -368,7 +406,8 @@ class BatchHandle:
         """
         ids = [t for i in self.pending if (t := self.task_ids[i]) is not None]
         if ids:
-            self._backoff(lambda: self.app.control.revoke(ids, terminate=terminate))
+            with _reachable("cancel", self.settings):
+                self.app.control.revoke(ids, terminate=terminate)
         self._cancelled = True
         self.close()
         return ids
@@ -378,6 +417,25 @@ def _run_id(client: redis.Redis) -> str | None:
     info: dict[str, Any] = client.info("server")
     rid = info.get("run_id")
     return None if rid is None else str(rid)
+
+
+def _publish(
+    app: Celery,
+    settings: OptimizerClientSettings,
+    jobs: Sequence[tuple[GaitRequest, str | None]],
+) -> None:
+    """Send one solve task per ``(request, task id)`` by name, on one producer.
+
+    Raises:
+        ServiceUnavailableError: the broker stayed unreachable through the publish retries.
+    """
+    policy = _publish_retry_policy(settings)
+    with _reachable("publish", settings), app.producer_or_acquire() as producer:
+        for request, task_id in jobs:
+            app.send_task(
+                SOLVE_TASK_NAME, args=[request.model_dump(mode="json")], task_id=task_id,
+                producer=producer, retry=True, retry_policy=policy,
+            )
 
 
 def make_requests(
@@ -404,7 +462,7 @@ def submit_batch(
     *,
     options: SolverOptions | None = None,
     app: Celery | None = None,
-    settings: WorkerSettings | None = None,
+    settings: OptimizerClientSettings | None = None,
     params: AmberParams | None = None,
     space: ActionSpace | None = None,
     use_cache: bool = True,
@@ -414,14 +472,15 @@ def submit_batch(
 ) -> BatchHandle:
     """Submit ``(n, 5)`` actions (project order) for solving; return at once.
 
-    Gaits already in the cache are served from it without a task; the rest go out as one Celery
-    group to the solve queue.
+    Gaits already in the cache are served from it without a task; the rest are sent by name
+    to the solve queue.
 
     Args:
         actions: ``(n, 5)`` essential-constraint targets (see :mod:`shared.action_space`).
         options: solver options; None = ``settings.solver_options`` (the workers' built NLP).
-        app: Celery app (None = :func:`make_app` of ``settings``).
-        settings: worker settings (None = from the environment).
+        app: Celery app (None = :func:`make_client_app` of ``settings``).
+        settings: the workers' connection settings (None = ``app``'s, else
+            :class:`WorkerSettings` from the environment).
         params: robot model of the workers (keys the cache); None = the default AMBER-3M.
         space: action space (bounds checked here; scales cache keys).
         use_cache: look the actions up in the cache before sending tasks.
@@ -430,30 +489,28 @@ def submit_batch(
 
     Raises:
         InputError: an action outside the action space (the field names index and coordinate).
-        ServiceUnavailableError: Redis unreachable for ``settings.connect_timeout_s``.
+        ServiceUnavailableError: Redis unreachable for ``settings.redis.retry_budget_s``.
     """
-    settings = settings or (app.gaitpref_settings if app is not None else WorkerSettings())
-    app = app or make_app(settings)
+    if settings is None:
+        settings = app.gaitpref_settings if app is not None else WorkerSettings()
+    app = app or make_client_app(settings)
     space = space or ActionSpace.paper_default()
     options = options or settings.solver_options
     requests = make_requests(actions, options=options, space=space)
-    backoff = _Backoff(
-        budget_s=settings.connect_timeout_s, what="submit_batch", clock=clock, sleep=sleep
-    )
     backend_url = settings.resolved_result_backend_url
     broker_url = settings.resolved_broker_url
     backend_client = _redis(backend_url, settings)
     broker_client = backend_client if broker_url == backend_url else _redis(broker_url, settings)
-    run_id = backoff(lambda: _run_id(broker_client))
+    with _reachable("submit_batch", settings):
+        run_id = _run_id(broker_client)
 
     done: dict[int, GaitOutcome] = {}
     if use_cache and requests:
-        cache_url = settings.resolved_cache_url
-        cache_client = backend_client if cache_url == backend_url else _redis(cache_url, settings)
-        cache = GaitCache(cache_client, space=space)
+        cache = gait_cache(settings, space=space)
         model_id = (params or AmberParams()).model_id
         keys = [cache.key(model_id, r.options.options_hash(), r.action) for r in requests]
-        hits = backoff(lambda: cache.get_many(keys))
+        with _reachable("submit_batch", settings):
+            hits = cache.get_many(keys)
         for i, hit in enumerate(hits):
             if hit is not None:
                 result = hit.model_copy(
@@ -461,15 +518,9 @@ def submit_batch(
                 )
                 done[i] = GaitOutcome(i, tuple(requests[i].action), None, result)
 
-    task = app.tasks[SOLVE_TASK_NAME]
-    task_ids: list[str | None] = [None] * len(requests)
-    sigs = []
-    for i, r in enumerate(requests):
-        if i in done:
-            continue
-        tid = str(uuid.uuid4())
-        task_ids[i] = tid
-        sigs.append(task.s(r.model_dump(mode="json")).set(task_id=tid))
+    task_ids: list[str | None] = [
+        None if i in done else str(uuid.uuid4()) for i in range(len(requests))
+    ]
     handle = BatchHandle(
         app=app,
         settings=settings,
@@ -483,10 +534,10 @@ def submit_batch(
         clock=clock,
         sleep=sleep,
     )
-    if sigs:
-        job = group(sigs)
+    jobs = [(r, t) for r, t in zip(requests, task_ids, strict=True) if t is not None]
+    if jobs:
         try:
-            backoff(lambda: job.apply_async(retry=False))
+            _publish(app, settings, jobs)
         except ServiceUnavailableError:
             handle.close()
             raise

@@ -23,47 +23,133 @@ from __future__ import annotations
 
 import os
 from typing import Annotated, Any, Literal
-from urllib.parse import quote, urlsplit, urlunsplit
 
-from pydantic import Field, SecretStr, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic.fields import FieldInfo
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
 
-from shared.errors import InputError
+from shared.redis_client import RedisSettings
 from shared.schemas.gait import SolverOptions
 
 #: Seconds between the IPOPT wall-time limit and Celery's hard kill: room to wait briefly for a
 #: concurrent solve of the same gait, fetch a warm start, serialize and store the result.
 _TASK_OVERHEAD_S = 8.0
 
+#: Flat names of the :class:`RedisSettings` fields (keyword arguments and ``GAITPREF_<NAME>``
+#: environment variables), kept from before the fields were nested under ``redis``.
+_FLAT_REDIS_FIELDS = {
+    "broker_url": "url",
+    "redis_password": "password",
+    "tls_cert_reqs": "tls_cert_reqs",
+    "tls_ca_certs_path": "tls_ca_certs_path",
+    "tls_certfile_path": "tls_certfile_path",
+    "tls_keyfile_path": "tls_keyfile_path",
+    "connect_timeout_s": "retry_budget_s",
+}
+
 
 def _default_concurrency() -> int:
     return os.cpu_count() or 1
 
 
-class WorkerSettings(BaseSettings):
-    """Broker, result backend, cache and delivery knobs of the optimizer workers.
+class OptimizerClientSettings(BaseModel):
+    """What a client of the optimizer workers needs: their Redis and the NLP they built.
 
-    Every field can be set from the environment, e.g. ``GAITPREF_BROKER_URL``,
-    ``GAITPREF_CONCURRENCY``, ``GAITPREF_PROFILE=deployed``.
+    Embedded in the settings of every client (the learner's ``ExperimentSettings``); the
+    workers' :class:`WorkerSettings` extends it. The broker is ``redis.url``; ``broker_url``,
+    ``redis_password``, ``tls_*`` and ``connect_timeout_s`` are accepted as flat aliases of the
+    ``redis`` fields.
     """
 
-    model_config = SettingsConfigDict(env_prefix="GAITPREF_", extra="ignore", frozen=True)
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     #: ``dev`` allows a passwordless local Redis; ``deployed`` refuses one at start-up.
     profile: Literal["dev", "deployed"] = "dev"
-    #: ``redis://[:password@]host:port/db`` or ``rediss://`` (TLS).
-    broker_url: str = "redis://127.0.0.1:6379/0"
+    #: The broker (``redis.url``), with the password, TLS and timeouts of every URL below.
+    redis: RedisSettings = RedisSettings()
     #: Result backend; ``None`` = the broker URL.
     result_backend_url: str | None = None
     #: Redis of the gait cache; ``None`` = the result backend URL.
     cache_url: str | None = None
-    #: Password injected into every URL that carries none (keeps it out of the URL strings).
-    redis_password: SecretStr | None = None
-    #: ``rediss://`` only: certificate verification of the Redis server.
-    tls_cert_reqs: Literal["required", "optional", "none"] = "required"
-    tls_ca_certs_path: str | None = None
-    tls_certfile_path: str | None = None
-    tls_keyfile_path: str | None = None
+    #: Solver options of the NLP each worker process builds at start-up (requests with other
+    #: structural options build, and keep, their own).
+    solver_options: SolverOptions = Field(default_factory=SolverOptions)
+    #: Client: result polling period [s] (a backstop: results also arrive by notification).
+    poll_interval_s: Annotated[float, Field(gt=0)] = 0.25
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fold_flat_redis_fields(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or not _FLAT_REDIS_FIELDS.keys() & data.keys():
+            return data
+        data = dict(data)
+        nested = data.get("redis", {})
+        nested = dict(nested.model_dump() if isinstance(nested, RedisSettings) else nested)
+        for flat, name in _FLAT_REDIS_FIELDS.items():
+            if flat in data:
+                nested[name] = data.pop(flat)
+        data["redis"] = nested
+        return data
+
+    @property
+    def resolved_broker_url(self) -> str:
+        return self.redis.resolve()
+
+    @property
+    def resolved_result_backend_url(self) -> str:
+        return self.redis.resolve(self.result_backend_url)
+
+    @property
+    def resolved_cache_url(self) -> str:
+        return self.redis.resolve(self.cache_url or self.result_backend_url)
+
+    def check_safe(self) -> None:
+        """Refuse an unsafe deployed configuration; call at start-up.
+
+        Raises:
+            InputError: the ``deployed`` profile with a passwordless Redis URL, or with TLS
+                certificate verification switched off.
+        """
+        if self.profile == "deployed":
+            self.redis.check_safe((
+                ("broker_url", self.resolved_broker_url),
+                ("result_backend_url", self.resolved_result_backend_url),
+                ("cache_url", self.resolved_cache_url),
+            ))
+
+
+class _FlatRedisEnv(PydanticBaseSettingsSource):
+    """``GAITPREF_BROKER_URL``, ``GAITPREF_REDIS_PASSWORD``, ``GAITPREF_TLS_*``: the flat
+    environment names of the ``redis`` fields (folded in by
+    :meth:`OptimizerClientSettings._fold_flat_redis_fields`)."""
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        env = {k.upper(): v for k, v in os.environ.items()}
+        return {
+            flat: env[f"GAITPREF_{flat.upper()}"]
+            for flat in _FLAT_REDIS_FIELDS
+            if f"GAITPREF_{flat.upper()}" in env
+        }
+
+
+class WorkerSettings(OptimizerClientSettings, BaseSettings):
+    """Broker, result backend, cache and delivery knobs of the optimizer workers.
+
+    Every field can be set from the environment, e.g. ``GAITPREF_BROKER_URL`` (or
+    ``GAITPREF_REDIS__URL``), ``GAITPREF_REDIS_PASSWORD``, ``GAITPREF_CONCURRENCY``,
+    ``GAITPREF_PROFILE=deployed``.
+    """
+
+    model_config = SettingsConfigDict(
+        env_prefix="GAITPREF_", env_nested_delimiter="__", extra="ignore", frozen=True
+    )
 
     #: Worker processes per ``gaitpref worker`` (one solve each at a time).
     concurrency: Annotated[int, Field(ge=1)] = Field(default_factory=_default_concurrency)
@@ -81,24 +167,19 @@ class WorkerSettings(BaseSettings):
     recovery_budget_s: Annotated[float, Field(gt=0)] = 30.0
     #: Results kept in the result backend [s].
     result_expires_s: Annotated[int, Field(ge=60)] = 24 * 3600
-    #: Retries of a task on a transient (Redis connection) error, with exponential backoff.
+    #: Retries of a task on a transient (Redis connection) error: Celery's ``max_retries`` and
+    #: ``retry_backoff`` (countdown ``transient_backoff_s * 2**retries``, with full jitter, up to
+    #: ``transient_backoff_max_s``).
     transient_max_retries: Annotated[int, Field(ge=0)] = 5
-    transient_backoff_s: Annotated[float, Field(gt=0)] = 0.5
+    transient_backoff_s: Annotated[int, Field(ge=1)] = 1
+    transient_backoff_max_s: Annotated[int, Field(ge=1)] = 10
 
-    #: Solver options of the NLP each worker process builds at start-up (requests with other
-    #: structural options build, and keep, their own).
-    solver_options: SolverOptions = Field(default_factory=SolverOptions)
     #: Warm-start from a cached neighbour at most this far away, in grid steps of the action
     #: space (Euclidean in the action space scaled by its discretization); ``0`` = never.
     max_warm_start_distance: Annotated[float, Field(ge=0)] = 4.0
     #: Expiry of cached gaits [s]; ``None`` = keep forever (a gait of a given model, options and
     #: action never changes).
     cache_ttl_s: Annotated[int, Field(gt=0)] | None = None
-
-    #: Client: how long to keep retrying an unreachable Redis before giving up [s].
-    connect_timeout_s: Annotated[float, Field(gt=0)] = 10.0
-    #: Client: result polling period [s] (a backstop: results also arrive by notification).
-    poll_interval_s: Annotated[float, Field(gt=0)] = 0.25
 
     worker_log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
@@ -132,86 +213,16 @@ class WorkerSettings(BaseSettings):
             return self.task_time_limit_s
         return self.solve_time_limit_s + _TASK_OVERHEAD_S
 
-    def _with_password(self, url: str) -> str:
-        if self.redis_password is None:
-            return url
-        parts = urlsplit(url)
-        if parts.password:
-            return url
-        user = quote(parts.username or "", safe="")
-        secret = quote(self.redis_password.get_secret_value(), safe="")
-        netloc = f"{user}:{secret}@{parts.hostname or ''}"
-        if parts.port is not None:
-            netloc += f":{parts.port}"
-        return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
-
-    @property
-    def resolved_broker_url(self) -> str:
-        return self._with_password(self.broker_url)
-
-    @property
-    def resolved_result_backend_url(self) -> str:
-        return self._with_password(self.result_backend_url or self.broker_url)
-
-    @property
-    def resolved_cache_url(self) -> str:
-        return self._with_password(self.cache_url or self.result_backend_url or self.broker_url)
-
-    def ssl_options(self, url: str) -> dict[str, Any] | None:
-        """TLS options for a ``rediss://`` URL (Celery's ``broker_use_ssl`` format), else None."""
-        if urlsplit(url).scheme != "rediss":
-            return None
-        import ssl
-
-        reqs = {
-            "required": ssl.CERT_REQUIRED,
-            "optional": ssl.CERT_OPTIONAL,
-            "none": ssl.CERT_NONE,
-        }[self.tls_cert_reqs]
-        opts: dict[str, Any] = {"ssl_cert_reqs": reqs}
-        if self.tls_ca_certs_path:
-            opts["ssl_ca_certs"] = self.tls_ca_certs_path
-        if self.tls_certfile_path:
-            opts["ssl_certfile"] = self.tls_certfile_path
-        if self.tls_keyfile_path:
-            opts["ssl_keyfile"] = self.tls_keyfile_path
-        return opts
-
-    def redis_client_kwargs(self, url: str) -> dict[str, Any]:
-        """Keyword arguments of ``redis.Redis.from_url`` for ``url`` (TLS options if rediss)."""
-        ssl_opts = self.ssl_options(url)
-        return dict(ssl_opts) if ssl_opts else {}
-
-    def check_safe(self) -> None:
-        """Refuse an unsafe deployed configuration; call at start-up.
-
-        Raises:
-            InputError: the ``deployed`` profile with a passwordless Redis URL, or with TLS
-                certificate verification switched off.
-        """
-        if self.profile != "deployed":
-            return
-        for name, url in (
-            ("broker_url", self.resolved_broker_url),
-            ("result_backend_url", self.resolved_result_backend_url),
-            ("cache_url", self.resolved_cache_url),
-        ):
-            parts = urlsplit(url)
-            if parts.scheme not in ("redis", "rediss"):
-                raise InputError(
-                    name, f"scheme {parts.scheme!r} is not redis:// or rediss://",
-                    "use a Redis URL",
-                )
-            if not parts.password:
-                raise InputError(
-                    name,
-                    "the deployed profile refuses a Redis without a password",
-                    "set GAITPREF_REDIS_PASSWORD or put the password in the URL "
-                    "(redis://:PASSWORD@host:6379/0), and require it in redis.conf (requirepass)",
-                )
-            if parts.scheme == "rediss" and self.tls_cert_reqs == "none":
-                raise InputError(
-                    "tls_cert_reqs",
-                    "the deployed profile refuses TLS without certificate verification",
-                    "set GAITPREF_TLS_CERT_REQS=required and GAITPREF_TLS_CA_CERTS_PATH",
-                )
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (
+            init_settings, env_settings, _FlatRedisEnv(settings_cls), dotenv_settings,
+            file_secret_settings,
+        )

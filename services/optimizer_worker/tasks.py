@@ -4,8 +4,9 @@ It validates the request (an invalid payload fails once, with an error naming th
 the gait up in the cache, solves it at most once across all workers (single flight), warm-starts
 from the nearest cached neighbour, caps IPOPT's wall time at the hard limit, stores the result
 and returns it as a JSON dict (:class:`shared.schemas.gait.GaitResult`). Only transient Redis
-errors are retried. Each worker process builds its NLP once, at start-up
-(``worker_process_init``), and reuses it for every task.
+errors are retried: first inside redis-py (the cache's client has redis-py's ``Retry``), then by
+Celery (``autoretry_for`` with exponential ``retry_backoff``). Each worker process builds its NLP
+once, at start-up (``worker_process_init``), and reuses it for every task.
 """
 
 from __future__ import annotations
@@ -16,20 +17,16 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-import redis
 from celery import Celery, Task
 from celery.signals import worker_process_init
 from pydantic import ValidationError
 
-from services.optimizer_worker.cache import (
-    TRANSIENT_REDIS_ERRORS,
-    GaitCache,
-    LockBusyError,
-)
-from services.optimizer_worker.celery_app import SOLVE_TASK_NAME
+from services.optimizer_worker.cache import GaitCache, LockBusyError
 from services.optimizer_worker.settings import WorkerSettings
 from shared.action_space import ActionSpace
 from shared.errors import InputError
+from shared.keys import SOLVE_TASK_NAME
+from shared.redis_client import TRANSIENT_REDIS_ERRORS, redis_client
 from shared.robot_model import AmberParams
 from shared.schemas.gait import GaitRequest, GaitResult, SolverOptions
 
@@ -122,14 +119,7 @@ _STATE: ProcessState | None = None
 def init_process(settings: WorkerSettings) -> ProcessState:
     """Build this process's state: Redis client of the cache, and the default NLP."""
     global _STATE
-    url = settings.resolved_cache_url
-    client = redis.Redis.from_url(
-        url,
-        socket_timeout=10.0,
-        socket_connect_timeout=5.0,
-        health_check_interval=10,
-        **settings.redis_client_kwargs(url),
-    )
+    client = redis_client(settings.redis, settings.resolved_cache_url)
     state = ProcessState(
         settings=settings,
         params=AmberParams(),
@@ -212,13 +202,6 @@ def run_solve(task: Task, payload: Any, settings: WorkerSettings) -> dict[str, A
     except LockBusyError as exc:
         # Not a failure: another worker is solving this gait. Come back when it may be done.
         raise task.retry(exc=exc, countdown=0.5, max_retries=_MAX_LOCK_RETRIES) from None
-    except TRANSIENT_REDIS_ERRORS as exc:
-        retries = int(task.request.retries or 0)
-        raise task.retry(
-            exc=exc,
-            countdown=min(10.0, settings.transient_backoff_s * 2 ** min(retries, 8)),
-            max_retries=settings.transient_max_retries,
-        ) from None
     return _reply(outcome.result, cache_hit=outcome.cache_hit, request=request)
 
 
@@ -247,7 +230,12 @@ def register(app: Celery, settings: WorkerSettings) -> None:
         acks_late=True,
         reject_on_worker_lost=True,
         time_limit=settings.effective_task_time_limit_s,
+        # A Redis still unreachable after redis-py's own retries: run the task again later.
+        autoretry_for=TRANSIENT_REDIS_ERRORS,
         max_retries=settings.transient_max_retries,
+        retry_backoff=settings.transient_backoff_s,
+        retry_backoff_max=settings.transient_backoff_max_s,
+        retry_jitter=True,
         typing=False,
     )
     def solve_gait(self: Task, request: Any) -> dict[str, Any]:

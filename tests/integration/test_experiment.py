@@ -14,9 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -26,20 +23,19 @@ from typing import Any
 
 import pytest
 
-from services.learner.experiment_demo import EmbeddedRobot
 from services.learner.experiment_node import ExperimentClient
 from services.learner.experiment_node import run as run_service
 from services.learner.experiment_settings import ExperimentSettings
 from services.learner.experiment_store import ExperimentStore
 from services.learner.linecospar import LineCoSparNLP
-from services.robot_bridge.settings import ZenohSettings
-from services.robot_bridge.transport import open_session
+from services.local.harness import EmbeddedRobot, ManagedProcess, gaitpref_process
+from services.optimizer_worker.settings import OptimizerClientSettings
+from shared.redis_client import RedisSettings
 from shared.schemas.experiment import ExperimentRecord, Preference, PreferencePair
+from shared.transport import open_session
+from shared.zenoh_settings import ZenohSettings
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(400)]
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
 
 @pytest.fixture(scope="module")
 def worker(redis_server: str, module_worker_factory: Callable[..., Any]) -> Any:
@@ -116,8 +112,9 @@ def test_preferences_from_an_independent_client(
     store = ExperimentStore.from_url(redis_server)
     operator = client(eid)
     settings = ExperimentSettings(
-        experiment_id=eid, redis_url=redis_server, broker_url=redis_server,
-        connect=[robot.endpoint], trial_steps=5, max_iterations=6, random_seed=0,
+        experiment_id=eid, redis=RedisSettings(url=redis_server),
+        optimizer=OptimizerClientSettings(redis=RedisSettings(url=redis_server)),
+        zenoh={"connect": [robot.endpoint]}, trial_steps=5, max_iterations=6, random_seed=0,
     )
     stop = threading.Event()
     result: dict[str, Any] = {}
@@ -176,39 +173,6 @@ def test_preferences_from_an_independent_client(
     assert "error" not in result, result.get("error")
 
 
-class ServiceProcess:
-    """``python -m services.learner.commands experiment run`` as a subprocess."""
-
-    def __init__(self, args: list[str], log_path: Path) -> None:
-        self.args = args
-        self.log_path = log_path
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def start(self) -> ServiceProcess:
-        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-        with self.log_path.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "services.learner.commands", "experiment", "run",
-                 *self.args],
-                cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-            )
-        return self
-
-    def kill(self) -> None:
-        assert self.proc is not None
-        os.kill(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(timeout=10)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=10)
-
-
 def test_killed_service_resumes_from_redis(
     redis_server: str, worker: Any, robot: EmbeddedRobot, client: Callable[[str], Any],
     tmp_path: Path,
@@ -218,10 +182,13 @@ def test_killed_service_resumes_from_redis(
     args = ["--id", eid, "--redis", redis_server, "--broker", redis_server,
             "--connect", robot.endpoint, "--trial-steps", "5", "--iterations", "6",
             "--seed", "1"]
-    procs: list[ServiceProcess] = []
+    procs: list[ManagedProcess] = []
 
-    def start() -> ServiceProcess:
-        p = ServiceProcess(args, tmp_path / f"service{len(procs)}.log").start()
+    def start() -> ManagedProcess:
+        """``gaitpref experiment run`` as a subprocess."""
+        p = gaitpref_process(["experiment", "run", *args],
+                             log_path=tmp_path / f"service{len(procs)}.log",
+                             stop_timeout_s=60.0).start()
         procs.append(p)
         return p
 
@@ -277,11 +244,12 @@ def test_presolve_serves_the_next_batch_from_the_cache(
     store = ExperimentStore.from_url(redis_server)
     operator = client(eid)
     settings = ExperimentSettings(
-        experiment_id=eid, redis_url=redis_server, broker_url=redis_server,
-        connect=[robot.endpoint], trial_steps=5, max_iterations=6, random_seed=2,
+        experiment_id=eid, redis=RedisSettings(url=redis_server),
+        optimizer=OptimizerClientSettings(redis=RedisSettings(url=redis_server)),
+        zenoh={"connect": [robot.endpoint]}, trial_steps=5, max_iterations=6, random_seed=2,
         presolve_next=True,
     )
-    gait_id = CelerySolveClient(settings.worker_settings()).gait_id
+    gait_id = CelerySolveClient(settings.optimizer).gait_id
     r = redis.Redis.from_url(redis_server)
     stop = threading.Event()
     thread = threading.Thread(target=run_service, kwargs={"settings": settings, "stop": stop},

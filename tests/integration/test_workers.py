@@ -15,11 +15,17 @@ import pytest
 import redis
 
 from services.optimizer_worker.cache import GaitCache
-from services.optimizer_worker.celery_app import SOLVE_TASK_NAME, make_app
-from services.optimizer_worker.client import BatchHandle, GaitOutcome, submit_batch
+from services.optimizer_worker.client import (
+    BatchHandle,
+    GaitOutcome,
+    make_client_app,
+    submit_batch,
+)
 from services.optimizer_worker.settings import WorkerSettings
 from services.optimizer_worker.tasks import RejectedRequestError
 from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
+from shared.keys import SOLVE_TASK_NAME
+from shared.redis_client import RedisSettings
 from shared.robot_model import AmberParams
 from shared.schemas.gait import SolverOptions
 
@@ -41,7 +47,9 @@ def neighbour(dv: float = 0.0, dl: float = 0.0, dc: float = 0.0) -> list[float]:
 
 
 def settings_for(url: str) -> WorkerSettings:
-    return WorkerSettings(broker_url=url, solver_options=OPTIONS, connect_timeout_s=5.0)
+    return WorkerSettings(
+        redis=RedisSettings(url=url, retry_budget_s=5.0), solver_options=OPTIONS
+    )
 
 
 def cache_for(url: str) -> GaitCache:
@@ -69,7 +77,7 @@ def test_batch_of_four_in_submission_order_then_served_from_cache(
     actions = [neighbour(), neighbour(dv=0.05), neighbour(dl=-0.05), neighbour(dv=0.05, dl=-0.05)]
     cache = cache_for(redis_server)
     assert solve_counts(cache, actions) == [0, 0, 0, 0]
-    app = make_app(settings_for(redis_server))
+    app = make_client_app(settings_for(redis_server))
     progress: list[tuple[int, int, int]] = []
 
     def on_progress(outcome: GaitOutcome, done: int, total: int) -> None:
@@ -112,7 +120,7 @@ def test_concurrent_requests_for_one_action_are_solved_once(
     action = neighbour(dv=-0.05, dl=-0.05)
     cache = cache_for(redis_server)
     assert solve_counts(cache, [action]) == [0]
-    app = make_app(settings_for(redis_server))
+    app = make_client_app(settings_for(redis_server))
     # Two workers take the two copies at once: one solves, the other waits on the lock.
     results = submit_batch([action, action], app=app).results(timeout_s=90)
     assert all(o.result is not None and o.error is None for o in results)
@@ -125,7 +133,7 @@ def test_concurrent_requests_for_one_action_are_solved_once(
 def test_malformed_payload_is_rejected_once_naming_the_field(
     redis_server: str, pool: list[Any]
 ) -> None:
-    app = make_app(settings_for(redis_server))
+    app = make_client_app(settings_for(redis_server))
     bad = app.send_task(SOLVE_TASK_NAME, args=[{"action": [0.44, 0.54]}])
     with pytest.raises(RejectedRequestError) as info:
         bad.get(timeout=30)
@@ -157,7 +165,7 @@ def test_sigkilled_worker_mid_solve_batch_completes_each_action_once(
                neighbour(dc=0.04, dl=0.05)]
     cache = cache_for(redis_server)
     assert solve_counts(cache, actions) == [0, 0, 0, 0]
-    app = make_app(settings_for(redis_server))
+    app = make_client_app(settings_for(redis_server))
     handle = submit_batch(actions, app=app)
 
     # Kill the victim while it holds the solve lock of its task (i.e. mid-solve).
@@ -203,7 +211,7 @@ def test_redis_restart_mid_batch_client_reconnects_and_completes(
     url: str = server.url
     worker_factory(url, solver_options=OPTIONS)
     actions = [neighbour(dl=0.05), neighbour(dl=0.05, dv=0.05), neighbour(dl=0.05, dc=0.02)]
-    app = make_app(settings_for(url))
+    app = make_client_app(settings_for(url))
     handle = submit_batch(actions, app=app)
     t0 = time.monotonic()
     results = _restart_batch(handle, lambda: server.restart(down_s=1.0))
@@ -219,17 +227,19 @@ def test_unreachable_redis_fails_clearly_and_does_not_hang(
     server = redis_factory()
     url: str = server.url
     server.stop()
-    settings = WorkerSettings(broker_url=url, solver_options=OPTIONS, connect_timeout_s=2.0)
+    settings = WorkerSettings(
+        redis=RedisSettings(url=url, retry_budget_s=2.0), solver_options=OPTIONS
+    )
     t0 = time.monotonic()
     with pytest.raises(ServiceUnavailableError, match="Redis unreachable"):
-        submit_batch([A_STAR], app=make_app(settings))
+        submit_batch([A_STAR], app=make_client_app(settings))
     assert time.monotonic() - t0 < 15
 
 
 def test_batch_timeout_and_cancel_without_workers(redis_factory: Callable[..., Any]) -> None:
     server = redis_factory()
     url: str = server.url
-    app = make_app(settings_for(url))
+    app = make_client_app(settings_for(url))
     handle = submit_batch([A_STAR, neighbour(dv=0.05)], app=app)
     t0 = time.monotonic()
     with pytest.raises(BatchTimeoutError, match="2 of 2 gaits"):
@@ -246,7 +256,7 @@ def test_a_solve_past_the_hard_limit_ends_as_a_failed_result(
     url = redis_factory().url
     # IPOPT's own max_wall_time comes from the hard limit: 50 ms stops any cold solve.
     worker_factory(url, solver_options=OPTIONS, env={"GAITPREF_SOLVE_TIME_LIMIT_S": "0.05"})
-    app = make_app(settings_for(url))
+    app = make_client_app(settings_for(url))
     t0 = time.monotonic()
     out = submit_batch([A_STAR], app=app).results(timeout_s=60)[0]
     assert time.monotonic() - t0 < 30
@@ -263,7 +273,7 @@ def test_cancel_revokes_the_unstarted_gaits_of_a_stale_batch(
 ) -> None:
     url = redis_factory().url
     worker = worker_factory(url, solver_options=OPTIONS)
-    app = make_app(settings_for(url))
+    app = make_client_app(settings_for(url))
     actions = [neighbour(dv=-0.1), neighbour(dv=-0.1, dl=0.05), neighbour(dv=-0.1, dc=0.02)]
     handle = submit_batch(actions, app=app)
     deadline = time.monotonic() + 60

@@ -10,24 +10,22 @@ the robot client are the real ones (Celery app, zenoh session), never called by 
 from __future__ import annotations
 
 import json
-import socket
 import uuid
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 import pytest
-import redis
 
 from services.learner.experiment import ExperimentService, make_learner
 from services.learner.experiment_adapters import CelerySolveClient
 from services.learner.experiment_store import ExperimentStore, StaleRecordError
 from services.learner.linecospar import LineCoSparNLP
-from services.optimizer_worker.settings import WorkerSettings
-from services.robot_bridge.client import RobotClient
-from services.robot_bridge.settings import ZenohSettings
-from services.robot_bridge.transport import open_session
+from services.local.harness import loopback_endpoint
+from services.optimizer_worker.settings import OptimizerClientSettings
 from shared.action_space import ActionSpace
+from shared.redis_client import RedisSettings, redis_client
+from shared.robot_client import RobotClient
 from shared.schemas.bridge import TrialSummary
 from shared.schemas.experiment import (
     ExperimentConfig,
@@ -39,35 +37,31 @@ from shared.schemas.experiment import (
     TrialRecord,
     slot_label,
 )
+from shared.transport import open_session
+from shared.zenoh_settings import ZenohSettings
 
 SPACE = ActionSpace.paper_default()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="module")
 def robot() -> Iterator[RobotClient]:
     """A real robot client on a zenoh peer session (no bridge: never asked to run a trial)."""
-    zs = ZenohSettings(mode="peer", listen=[f"tcp/127.0.0.1:{_free_port()}"])
+    zs = ZenohSettings(mode="peer", listen=[loopback_endpoint()])
     with open_session(zs) as session, RobotClient(session, "amber3m-sim") as client:
         yield client
 
 
 @pytest.fixture(scope="module")
 def solver(redis_server: str) -> CelerySolveClient:
-    return CelerySolveClient(WorkerSettings(broker_url=redis_server))
+    return CelerySolveClient(OptimizerClientSettings(redis=RedisSettings(url=redis_server)))
 
 
 @pytest.fixture
 def store(redis_server: str) -> ExperimentStore:
     prefix = f"test:{uuid.uuid4().hex[:8]}"
     return ExperimentStore(
-        redis.Redis.from_url(redis_server), prefix=prefix, index_key=f"{prefix}:index",
-        connect_timeout_s=1.0,
+        redis_client(RedisSettings(url=redis_server, retry_budget_s=1.0)), prefix=prefix,
+        index_key=f"{prefix}:index",
     )
 
 
@@ -333,9 +327,9 @@ def test_store_outage_rejects_the_preference_and_loses_nothing(
     redis_factory: Callable[..., Any], solver: CelerySolveClient, robot: RobotClient
 ) -> None:
     server = redis_factory(persistent=True)
-    store = ExperimentStore(redis.Redis.from_url(server.url, socket_timeout=1.0,
-                                                 socket_connect_timeout=0.5),
-                            connect_timeout_s=0.5)
+    store = ExperimentStore.from_settings(RedisSettings(
+        url=server.url, socket_timeout_s=1.0, socket_connect_timeout_s=0.5, retry_budget_s=0.5
+    ))
     rec, _ = seed_experiment(store, "e1", outcomes=["walked", "walked"])
     svc = ExperimentService(experiment_id="e1", store=store, solver=solver, robot=robot)
     svc.open()
