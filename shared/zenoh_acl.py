@@ -27,11 +27,16 @@ includes the message's. A denied put is dropped silently (the publisher sees no 
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from shared import keys
+
+if TYPE_CHECKING:
+    import zenoh
 
 LEARNER_USER = "learner"
 BRIDGE_USER = "bridge"
@@ -203,3 +208,57 @@ def access_control(policy: AccessPolicy) -> dict[str, Any]:
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def read_users_file(path: Path) -> list[str]:
+    """The user names of a router's user/password dictionary (one ``user:password`` a line).
+
+    zenoh reads the same file (``transport/auth/usrpwd/dictionary_file``): the user is what
+    precedes the first ``:``, both sides are trimmed, blank lines are skipped.
+
+    Raises:
+        InputError: the file cannot be read, or a line has no ``:``, an empty user or password.
+    """
+    from shared.errors import InputError
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError("users_file", f"{path}: {exc.strerror}",
+                         "mount the user/password dictionary (a secret file) there") from None
+    users: list[str] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user.strip() or not password.strip():
+            raise InputError("users_file", f"{path} line {number} is not 'user:password'",
+                             "write one user:password a line, both non-empty")
+        users.append(user.strip())
+    if not users:
+        raise InputError("users_file", f"{path} lists no user",
+                         "write one user:password a line (learner, bridge, robot, ...)")
+    return users
+
+
+def secure_router_config(
+    cfg: zenoh.Config, *, users_file: Path, policy: AccessPolicy | None
+) -> list[str]:
+    """Make the router ``cfg`` authenticate every session and, with ``policy``, filter them.
+
+    Args:
+        cfg: the router's configuration (modified in place).
+        users_file: its user/password dictionary (a secret file).
+        policy: the access policy; ``None`` = authenticated sessions may do anything.
+
+    Returns:
+        The user names of ``users_file``.
+
+    Raises:
+        InputError: a bad ``users_file``.
+    """
+    users = read_users_file(users_file)
+    cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
+    if policy is not None:
+        cfg.insert_json5("access_control", json.dumps(access_control(policy)))
+    return users
