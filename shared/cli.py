@@ -4,19 +4,18 @@ Every command (``gaitpref ...`` from :mod:`services.local.cli`, and the ``python
 entries of the services) runs inside :func:`run_app` or :func:`run_guarded`, which turn errors
 into one line on stderr and an :class:`ExitStatus`:
 
-========================  ===============  ==================================================
-error                     status           printed
-========================  ===============  ==================================================
-none                      ``OK`` 0
-click usage error         ``USAGE`` 2      click's usage message (unknown option, bad value)
-:class:`InputError`,      ``USAGE`` 2      ``error: <field>: <problem>. Fix: <fix>``
-settings ValidationError                   (the field, its environment variable and the fix)
-:class:`WorkFailedError`  ``FAILED`` 3     the work ran and did not succeed (a solve that did
-                                           not converge, a trial that did not complete)
-:class:`ServiceUnavail..  ``UNAVAILABLE``  ``unavailable: ...`` (Redis, zenoh, workers)
-other GaitprefError       ``ERROR`` 1      ``error: ...``
-Ctrl-C                    ``INTERRUPTED``
-========================  ===============  ==================================================
+* no error: ``OK`` (0);
+* a click usage error (unknown option, a value of the wrong type): click's usage message,
+  ``USAGE`` (2);
+* :class:`~shared.errors.InputError`, or invalid settings (a pydantic ``ValidationError``, an
+  environment value that does not parse): ``error: <field>: <problem>. Fix: <fix>`` naming the
+  field and its environment variable, ``USAGE`` (2);
+* :class:`~shared.errors.WorkFailedError` (a solve that did not converge, a trial that did not
+  complete; the result is already printed): ``failed: ...``, ``FAILED`` (3);
+* :class:`~shared.errors.ServiceUnavailableError` (Redis, a zenoh router, the workers):
+  ``unavailable: ...``, ``UNAVAILABLE`` (4);
+* any other :class:`~shared.errors.GaitprefError`: ``error: ...``, ``ERROR`` (1);
+* Ctrl-C: ``INTERRUPTED`` (130). Any other exception is a bug and keeps its traceback.
 
 It lives in ``shared/`` because the services' own command modules raise these errors and their
 ``python -m`` entries use this boundary, and a service may not import the composition root.
@@ -29,7 +28,7 @@ import sys
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from shared.errors import GaitprefError, InputError, ServiceUnavailableError
+from shared.errors import GaitprefError, InputError, ServiceUnavailableError, WorkFailedError
 
 if TYPE_CHECKING:
     import typer
@@ -55,11 +54,6 @@ class ExitStatus(enum.IntEnum):
     UNAVAILABLE = 4
     #: Stopped by Ctrl-C (128 + SIGINT, the shell's convention).
     INTERRUPTED = 130
-
-
-class WorkFailedError(GaitprefError):
-    """The command did its work and the work did not succeed (exit :attr:`ExitStatus.FAILED`);
-    the command has already printed the result."""
 
 
 def settings_error(exc: ValidationError, settings_cls: type[BaseSettings]) -> InputError:

@@ -35,5 +35,10 @@ class ServiceUnavailableError(GaitprefError):
     """A required service (Redis, a zenoh router, a worker pool) could not be reached in time."""
 
 
+class WorkFailedError(GaitprefError):
+    """A command did its work and the work did not succeed (a solve that did not converge, a
+    trial that did not complete); the command line exits ``FAILED`` (:mod:`shared.cli`)."""
+
+
 class BatchTimeoutError(GaitprefError, TimeoutError):
     """A batch of solves did not finish within its timeout."""

@@ -10,8 +10,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from shared.cli import WorkFailedError
-from shared.errors import InputError
+from shared.errors import InputError, WorkFailedError
 from shared.schemas.gait import GaitRequest, GaitResult, SolverOptions
 
 

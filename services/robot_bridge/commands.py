@@ -119,8 +119,7 @@ def robot_trial(
 
     from services.robot_bridge.gaits import command_from_released
     from shared import released_gaits
-    from shared.cli import WorkFailedError
-    from shared.errors import InputError
+    from shared.errors import InputError, WorkFailedError
     from shared.robot_client import RobotClient
     from shared.schemas.bridge import GaitCommand, TrialState
     from shared.schemas.gait import GaitResult

@@ -9,8 +9,8 @@ import typer
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from shared.cli import ExitStatus, WorkFailedError, build_settings, run_app, run_guarded
-from shared.errors import GaitprefError, InputError, ServiceUnavailableError
+from shared.cli import ExitStatus, build_settings, run_app, run_guarded
+from shared.errors import GaitprefError, InputError, ServiceUnavailableError, WorkFailedError
 from shared.zenoh_settings import ZenohSettings, service_defaults
 
 CLIENT = ZenohSettings.client()
