@@ -41,12 +41,12 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from services.robot_bridge.client import RobotClient  # noqa: E402
-from services.robot_bridge.gaits import command_from_released, load_released, reference_dir  # noqa: E402
+from services.robot_bridge.gaits import command_from_released  # noqa: E402
 from services.robot_bridge.settings import ZenohSettings  # noqa: E402
-from services.robot_bridge.sim_core import AmberSim  # noqa: E402
 from services.robot_bridge.summary import TelemetryLog  # noqa: E402
 from services.robot_bridge.transport import open_session  # noqa: E402
-from shared import keys  # noqa: E402
+from shared import keys, released_gaits  # noqa: E402
+from shared.robot_sim import AmberSim  # noqa: E402
 from shared.schemas.bridge import (  # noqa: E402
     EVENT_END,
     GaitCommand,
@@ -153,9 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args(argv)
 
-    ref = reference_dir(REPO_ROOT) / "icra2021" / "amber_p.json"
-    a_star = command_from_released(load_released(ref, 19), trial_id="bench", n_steps=None,
-                                   duration_s=args.telemetry_s)
+    a_star = command_from_released(released_gaits.entry("amber_p", 19), trial_id="bench",
+                                   n_steps=None, duration_s=args.telemetry_s)
     figures: dict[str, Any] = {"load_average_before": os.getloadavg()}
     print(f"load average before: {figures['load_average_before']} on {os.cpu_count()} cores")
 

@@ -11,13 +11,19 @@ CasADi ``SX``/``MX`` symbols alike (the collocation builds its NLP from these sa
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from math import comb
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import InputError
+
 DEGREE = 5
+#: Outputs (actuated joints) and state size of the planar AMBER-3M gait.
+N_OUTPUTS = 4
+N_STATE = 14
 
 
 def bernstein(tau: Any, degree: int = DEGREE) -> list[Any]:
@@ -77,7 +83,14 @@ def evaluate_d2(alpha: Any, tau: Any) -> Any:
 def phase(
     q: Any, c: npt.NDArray[np.float64], theta_plus: float | Any, theta_minus: float | Any
 ) -> Any:
-    """Phase ``tau(q)`` [-]: ``q`` ``(nq,)`` [m, rad]; ``c`` ``(nq,)`` phase row [m/rad]."""
+    """Phase ``tau(q)`` [-]: ``q`` ``(nq,)`` [m, rad]; ``c`` ``(nq,)`` phase row [m/rad].
+
+    The one definition of the phase: a float for a numeric ``q`` ``(nq,)``, ``(n,)`` for
+    ``(nq, n)`` columns of configurations, a symbol for a CasADi ``q``.
+    """
+    if isinstance(q, np.ndarray):
+        tau = (c @ q - theta_plus) / (theta_minus - theta_plus)
+        return float(tau) if np.ndim(tau) == 0 else tau
     theta = sum(float(c[i]) * q[i] for i in range(len(c)) if c[i] != 0.0)
     return (theta - theta_plus) / (theta_minus - theta_plus)
 
@@ -90,3 +103,87 @@ def paper_to_project_alpha(alpha_paper: npt.ArrayLike) -> npt.NDArray[np.float64
     # project row i <-> q index 3 + i; paper rows are q indices [6, 5, 3, 4]
     paper_q = [6, 5, 3, 4]
     return np.stack([a[paper_q.index(3 + i)] for i in range(4)])
+
+
+@dataclass(frozen=True)
+class BezierGait:
+    """One HZD gait: the Bezier virtual constraints, the phase range, the fixed point, the period.
+
+    The one gait type of the project: the optimizer produces it, the wire schemas carry its
+    fields (:class:`shared.schemas.gait.BezierGaitFields`), both simulators and the trial summary
+    run it.
+
+    Attributes:
+        alpha: ``(4, 6)`` Bezier coefficients, row ``i`` = actuated joint ``q[3 + i]`` (left hip,
+            left knee, right hip, right knee) with the right leg in stance [rad].
+        theta_plus: phase variable ``c q`` at the start of the step [m].
+        theta_minus: phase variable at the end of the step [m].
+        x0: ``(14,)`` post-impact state ``[q; v]`` (right leg in stance) [m, rad, m/s, rad/s].
+        step_time_s: duration of one step [s].
+
+    Raises:
+        InputError: on a wrong shape, a non-finite value or an empty phase range.
+    """
+
+    alpha: npt.NDArray[np.float64]
+    theta_plus: float
+    theta_minus: float
+    x0: npt.NDArray[np.float64]
+    step_time_s: float
+
+    def __post_init__(self) -> None:
+        alpha = np.array(self.alpha, dtype=float)
+        x0 = np.array(self.x0, dtype=float)
+        if alpha.shape != (N_OUTPUTS, DEGREE + 1):
+            raise InputError(
+                "alpha", f"has shape {alpha.shape}",
+                f"pass ({N_OUTPUTS}, {DEGREE + 1}) Bezier coefficients, rows in q order",
+            )
+        if x0.shape != (N_STATE,):
+            raise InputError("x0", f"has shape {x0.shape}", f"pass a ({N_STATE},) state [q; v]")
+        if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(x0))):
+            raise InputError("alpha/x0", "are not finite", "pass finite coefficients and state")
+        if self.theta_minus == self.theta_plus:
+            raise InputError("theta_minus", "equals theta_plus", "pass a non-empty phase range")
+        alpha.setflags(write=False)
+        x0.setflags(write=False)
+        object.__setattr__(self, "alpha", alpha)
+        object.__setattr__(self, "x0", x0)
+        object.__setattr__(self, "theta_plus", float(self.theta_plus))
+        object.__setattr__(self, "theta_minus", float(self.theta_minus))
+        object.__setattr__(self, "step_time_s", float(self.step_time_s))
+
+    @property
+    def phase_range(self) -> float:
+        """``theta_minus - theta_plus`` [m]."""
+        return self.theta_minus - self.theta_plus
+
+    def phase(self, q: Any, c: npt.NDArray[np.float64]) -> Any:
+        """Phase ``tau(q)`` [-] (:func:`phase`); ``c`` ``(nq,)`` the phase row [m/rad]."""
+        return phase(q, c, self.theta_plus, self.theta_minus)
+
+    def phase_rate(self, v: npt.NDArray[np.float64], c: npt.NDArray[np.float64]) -> float:
+        """``d tau / dt = c v / (theta_minus - theta_plus)`` [1/s] at ``v`` ``(nv,)``."""
+        return float((c / self.phase_range) @ v)
+
+    def desired(self, tau: Any) -> Any:
+        """Desired outputs ``y_d(tau)`` ``(4,)`` [rad]."""
+        return evaluate(self.alpha, tau)
+
+    def desired_d1(self, tau: Any) -> Any:
+        """``d y_d / d tau`` ``(4,)`` [rad]."""
+        return evaluate_d1(self.alpha, tau)
+
+    def desired_d2(self, tau: Any) -> Any:
+        """``d^2 y_d / d tau^2`` ``(4,)`` [rad]."""
+        return evaluate_d2(self.alpha, tau)
+
+    def wire_fields(self) -> dict[str, Any]:
+        """The gait as the JSON-ready fields of the wire schemas (lists and floats)."""
+        return {
+            "alpha": self.alpha.tolist(),
+            "step_time_s": self.step_time_s,
+            "theta_plus": self.theta_plus,
+            "theta_minus": self.theta_minus,
+            "x0": self.x0.tolist(),
+        }

@@ -6,7 +6,8 @@ receives an impulse ``dF`` and sticks, the configuration is unchanged and the ve
 
     D(q) (v_plus - v_minus) = J_sw(q)^T dF,      J_sw(q) v_plus = 0
 
-solved as the KKT system ``[[D, -J^T], [J, 0]] [v_plus; dF] = [D v_minus; 0]`` with ``D`` from
+solved as the KKT system ``[[D, -J^T], [J, 0]] [v_plus; dF] = [D v_minus; 0]``
+(:func:`shared.robot_numerics.impact_kkt`) with ``D`` from
 Pinocchio's ``crba`` (reflected rotor inertia included as ``model.armature``) and ``J_sw`` the
 ``(2, nv)`` rows x, z of the swing toe's ``LOCAL_WORLD_ALIGNED`` frame Jacobian. The old stance
 toe is released (its post-impact velocity is reported so a caller can check that it lifts off).
@@ -24,7 +25,8 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from shared.robot_model import BASE_X, LEFT_TOE, NQ, NV, RIGHT_TOE, swap_legs
+from shared import robot_numerics as rn
+from shared.robot_model import BASE_X, LEFT_TOE, NQ, RIGHT_TOE, swap_legs
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -107,13 +109,7 @@ def impact_map(
     mass = pin.crba(model, data, q)
     mass = np.triu(mass) + np.triu(mass, 1).T  # crba fills the upper triangle
     jac = toe_jacobian(model, data, q, swing_frame)
-    kkt = np.zeros((NV + 2, NV + 2))
-    kkt[:NV, :NV] = mass
-    kkt[:NV, NV:] = -jac.T
-    kkt[NV:, :NV] = jac
-    rhs = np.concatenate([mass @ v_minus, np.zeros(2)])
-    sol = np.linalg.solve(kkt, rhs)
-    v_plus, impulse = sol[:NV], sol[NV:]
+    v_plus, impulse = rn.impact_kkt(mass, jac, v_minus)
     released = toe_jacobian(model, data, q, stance_frame) @ v_plus
     x_plus = relabel(q, v_plus, model, data)
     return ImpactResult(

@@ -1,5 +1,9 @@
 """Closed-loop hybrid simulation of the pinned-stance AMBER-3M biped (independent of the NLP).
 
+The stance and impact KKT systems, the output law, the actuation matrix, the hip height and the
+phase are :mod:`shared.robot_numerics` and :mod:`shared.bezier` (shared with the 1 kHz robot
+simulator :mod:`shared.robot_sim`); this module keeps what differs: the exact (non-Baumgarte)
+stance constraint, variable-step integration with touchdown events, and the Poincare map.
 Numerics come only from Pinocchio (``crba``, ``nonLinearEffects``, frame Jacobians and classical
 frame accelerations) on the floating-base model of :func:`shared.robot_model.build_pinocchio_model`;
 nothing here uses the CasADi dynamics of the optimizer.
@@ -54,13 +58,13 @@ import numpy.typing as npt
 import pinocchio as pin
 from scipy.integrate import solve_ivp
 
-from shared import bezier
 from services.optimizer_worker.impact import impact_map
+from shared import bezier
+from shared import robot_numerics as rn
 from shared.errors import InputError
 from shared.robot_model import (
     ACTUATED,
     BASE_PITCH,
-    BASE_Z,
     LEFT_TOE,
     NQ,
     NU,
@@ -124,9 +128,7 @@ class PinnedBiped:
         self.data = self.model.createData()
         self.stance_id = self.model.getFrameId(RIGHT_TOE)
         self.swing_id = self.model.getFrameId(LEFT_TOE)
-        self.selection = np.zeros((NV, NU))
-        for i, j in enumerate(ACTUATED):
-            self.selection[j, i] = 1.0
+        self.selection = rn.actuation_matrix()
         self.baumgarte_gains = baumgarte_gains
         self.anchor = np.asarray(anchor_m, dtype=float)
         self._zero = np.zeros(NV)
@@ -164,10 +166,7 @@ class PinnedBiped:
             ``lam = lam0 + L_u u``.
         """
         t = terms if terms is not None else self.terms(q, v)
-        kkt = np.zeros((NV + 2, NV + 2))
-        kkt[:NV, :NV] = t.mass
-        kkt[:NV, NV:] = -t.jac.T
-        kkt[NV:, :NV] = t.jac
+        kkt = rn.kkt_matrix(t.mass, t.jac)
         rhs = np.zeros((NV + 2, NU + 1))
         rhs[:NV, 0] = -t.bias
         kp, kd = self.baumgarte_gains
@@ -176,7 +175,7 @@ class PinnedBiped:
             drift = drift - kp * (t.stance_pos - self.anchor) - kd * (t.jac @ v)
         rhs[NV:, 0] = drift
         rhs[:NV, 1:] = self.selection
-        sol = np.asarray(np.linalg.solve(kkt, rhs), dtype=np.float64)
+        sol = rn.solve(kkt, rhs)
         return sol[:NV, 0], sol[:NV, 1:], sol[NV:, 0], sol[NV:, 1:]
 
     def forward_dynamics(
@@ -268,9 +267,24 @@ class BezierController:
         self.c = biped.params.phase_coefficients()
         self._c_scaled = self.c / (self.theta_minus - self.theta_plus)
 
+    @classmethod
+    def for_gait(
+        cls,
+        biped: PinnedBiped,
+        gait: bezier.BezierGait,
+        *,
+        epsilon: float = 15.0,
+        torque_limit_nm: float | None = None,
+    ) -> BezierController:
+        """The controller of a :class:`shared.bezier.BezierGait` (its alpha and phase range)."""
+        return cls(
+            biped, gait.alpha, gait.theta_plus, gait.theta_minus,
+            epsilon=epsilon, torque_limit_nm=torque_limit_nm,
+        )
+
     def phase(self, q: FloatArray) -> float:
-        """Phase ``tau(q)`` [-]."""
-        return float((self.c @ q - self.theta_plus) / (self.theta_minus - self.theta_plus))
+        """Phase ``tau(q)`` [-] (:func:`shared.bezier.phase`)."""
+        return float(bezier.phase(q, self.c, self.theta_plus, self.theta_minus))
 
     def outputs(self, q: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray, float, float]:
         """``(y (4,) [rad], ydot (4,) [rad/s], tau [-], taudot [1/s])``."""
@@ -298,9 +312,7 @@ class BezierController:
         dy = v[act] - yd1 * dtau
         h_map = -np.outer(yd1, self._c_scaled)
         h_map[:, act] += np.eye(NU)
-        eps = self.epsilon
-        target = -2.0 * eps * dy - eps**2 * y + yd2 * dtau**2 - h_map @ a0
-        u = np.linalg.solve(h_map @ a_u, target)
+        u = rn.io_linearization(y, dy, h_map, -yd2 * dtau**2, a0, a_u, self.epsilon)
         if self.torque_limit_nm is not None:
             u = np.clip(u, -self.torque_limit_nm, self.torque_limit_nm)
         return u, a0 + a_u @ u, lam0 + l_u @ u
@@ -443,7 +455,6 @@ def simulate_step(
         else lim.default_max_step_time_s
     )
     mu = p.friction_coefficient
-    torso = p.torso_length_m
 
     def rhs(_t: float, x: FloatArray) -> FloatArray:
         q, v = x[:NQ], x[NQ:]
@@ -462,7 +473,7 @@ def simulate_step(
     def margins(x: FloatArray) -> dict[str, float]:
         q, v = x[:NQ], x[NQ:]
         _, _, lam = controller.closed_loop(q, v)
-        hip_z = q[BASE_Z] - torso * np.cos(q[BASE_PITCH])
+        hip_z = rn.hip_height_m(q, p)
         tau = controller.phase(q)
         return {
             "hip too low": hip_z - lim.min_hip_height_m,

@@ -37,9 +37,9 @@ import numpy.typing as npt
 import pinocchio as pin
 from pydantic import BaseModel, ConfigDict
 
-from shared import bezier
 from services.optimizer_worker import simulate as sim
 from services.optimizer_worker.impact import impact_map
+from shared import bezier, released_gaits
 from shared.errors import InputError, ModelMismatchError
 from shared.robot_model import ACTUATED, BASE_X, NQ, NU, NV, NX, AmberParams, swap_legs
 from shared.schemas.gait import (
@@ -500,12 +500,12 @@ def verify_gait(
 def result_from_released(gait: Mapping[str, Any], params: AmberParams) -> GaitResult:
     """Wrap one released ICRA 2021 gait (an entry of ``visited_actions``) as a GaitResult.
 
-    The paper recorded targets, not achieved essential values: ``essential`` holds the action
+    The gait is read by :func:`shared.released_gaits.bezier_gait`. The paper recorded targets,
+    not achieved essential values: ``essential`` holds the action
     (velocity and step length compare against the targets), ``step_time_s`` is ``T_v1``;
     MCOT and force figures are unknown (NaN). No trajectory: only (b) and (c) apply.
     """
-    tp = gait["trajectory_params"]
-    action = [float(v) for v in gait["action"]]
+    action = released_gaits.action(gait)
     nan = float("nan")
     return GaitResult(
         model_id=params.model_id,
@@ -517,11 +517,7 @@ def result_from_released(gait: Mapping[str, Any], params: AmberParams) -> GaitRe
         iterations=int(gait["ipopt"]["iterations"]),
         wall_time_s=nan,
         max_violation=nan,
-        alpha=bezier.paper_to_project_alpha(gait["bezier"]["matrix"]).tolist(),
-        step_time_s=float(tp["T_v1"]),
-        theta_plus=float(tp["PHIP0"]),
-        theta_minus=float(tp["PHIPF"]),
-        x0=[float(v) for v in gait["x0"]],
+        **released_gaits.bezier_gait(gait).wire_fields(),
         essential=EssentialValues(
             velocity_mps=action[0],
             clearance_tau=action[1],

@@ -3,7 +3,7 @@
 Subscribes ``robot/gait`` and ``robot/control``, answers ``robot/info``, declares the liveliness
 token ``alive/robot``, streams binary telemetry on ``robot/telemetry`` (1 kHz frames, batched)
 and publishes a :class:`~shared.schemas.bridge.RobotStatus` on every trial transition. The
-numerics are :class:`services.robot_bridge.sim_core.AmberSim`; this module is the thin edge.
+numerics are :class:`shared.robot_sim.AmberSim`; this module is the thin edge.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from services.robot_bridge.settings import SimRobotSettings
-from services.robot_bridge.sim_core import AmberSim, Frame
 from services.robot_bridge.transport import (
     describe_error,
     error_report,
@@ -30,6 +29,7 @@ from services.robot_bridge.transport import (
 from shared import keys
 from shared.errors import GaitprefError
 from shared.robot_model import AmberParams
+from shared.robot_sim import AmberSim, Frame
 from shared.schemas.bridge import (
     EVENT_END,
     GaitCommand,

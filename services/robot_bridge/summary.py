@@ -169,10 +169,10 @@ def output_errors(
     q_sw = q.copy()
     q_sw[left, LEFT_HIP], q_sw[left, RIGHT_HIP] = q[left, RIGHT_HIP], q[left, LEFT_HIP]
     q_sw[left, LEFT_KNEE], q_sw[left, RIGHT_KNEE] = q[left, RIGHT_KNEE], q[left, LEFT_KNEE]
-    tau = (q_sw @ c - command.theta_plus) / (command.theta_minus - command.theta_plus)
-    tau = np.clip(tau, 0.0, 1.0)
+    gait = command.bezier_gait()
+    tau = np.clip(gait.phase(q_sw.T, c), 0.0, 1.0)
     basis = np.array(bezier.bernstein(tau))  # (6, n)
-    yd = command.alpha_array @ basis  # (4, n)
+    yd = gait.alpha @ basis  # (4, n)
     return np.asarray(q_sw[:, list(ACTUATED)] - yd.T, dtype=float)
 
 

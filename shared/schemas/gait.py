@@ -16,7 +16,10 @@ import hashlib
 import json
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from shared.bezier import BezierGait
 
 SCHEMA_VERSION = 1
 
@@ -134,8 +137,54 @@ class GaitTrajectory(BaseModel):
     impact_impulse_ns: Annotated[list[float], Field(min_length=2, max_length=2)]
 
 
-class GaitResult(BaseModel):
-    """Result of one gait solve. ``success=False`` is a result, never an exception."""
+class BezierGaitFields(BaseModel):
+    """The wire fields of a :class:`shared.bezier.BezierGait`, shared by every schema that
+    carries a gait (:class:`GaitResult`, :class:`shared.schemas.bridge.GaitCommand`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    alpha: Annotated[list[list[float]], Field(min_length=4, max_length=4)]
+    step_time_s: float
+    theta_plus: float
+    theta_minus: float
+    x0: Vector14
+
+    @field_validator("alpha")
+    @classmethod
+    def _alpha_shape(cls, v: list[list[float]]) -> list[list[float]]:
+        if any(len(row) != 6 for row in v):
+            raise ValueError("alpha must be 4 rows of 6 Bezier coefficients (alpha_0..alpha_5)")
+        return v
+
+    @classmethod
+    def gait_field_names(cls) -> set[str]:
+        """Names of the gait fields (to copy a gait between schemas without listing them)."""
+        return set(BezierGaitFields.model_fields)
+
+    def gait_fields(self) -> dict[str, object]:
+        """The gait fields of this message as a dict (JSON-ready)."""
+        return self.model_dump(include=self.gait_field_names())
+
+    def bezier_gait(self) -> BezierGait:
+        """The gait as a :class:`shared.bezier.BezierGait` (arrays, validated).
+
+        Raises:
+            InputError: if the fields do not form a runnable gait (non-finite, empty phase range).
+        """
+        return BezierGait(
+            alpha=np.asarray(self.alpha, dtype=float),
+            theta_plus=self.theta_plus,
+            theta_minus=self.theta_minus,
+            x0=np.asarray(self.x0, dtype=float),
+            step_time_s=self.step_time_s,
+        )
+
+
+class GaitResult(BezierGaitFields):
+    """Result of one gait solve. ``success=False`` is a result, never an exception.
+
+    The gait itself (alpha, phase range, x0, step time) is :class:`BezierGaitFields`.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
@@ -150,11 +199,6 @@ class GaitResult(BaseModel):
     iterations: int
     wall_time_s: float
     max_violation: float
-    alpha: Annotated[list[list[float]], Field(min_length=4, max_length=4)]
-    step_time_s: float
-    theta_plus: float
-    theta_minus: float
-    x0: Vector14
     essential: EssentialValues
     mcot: float
     peak_torque_nm: float
@@ -169,10 +213,3 @@ class GaitResult(BaseModel):
     #: Cache id of the gait this solve was warm-started from (None = cold).
     warm_start_id: str | None = None
     request_id: str | None = None
-
-    @field_validator("alpha")
-    @classmethod
-    def _alpha_shape(cls, v: list[list[float]]) -> list[list[float]]:
-        if any(len(row) != 6 for row in v):
-            raise ValueError("alpha must be 4 rows of 6 Bezier coefficients")
-        return v

@@ -27,13 +27,13 @@ import pytest
 
 from services.robot_bridge.bridge import Bridge
 from services.robot_bridge.client import RobotClient
-from services.robot_bridge.gaits import command_from_released, load_released, reference_dir
+from services.robot_bridge.gaits import command_from_released
 from services.robot_bridge.settings import BridgeSettings, SimRobotSettings, ZenohSettings
-from services.robot_bridge.sim_core import AmberSim, SimOptions
 from services.robot_bridge.sim_robot import SimRobot
 from services.robot_bridge.summary import TelemetryLog
 from services.robot_bridge.transport import open_session
-from shared import keys
+from shared import keys, released_gaits
+from shared.robot_sim import AmberSim, SimOptions
 from shared.schemas.bridge import (
     EVENT_END,
     GaitCommand,
@@ -46,7 +46,6 @@ from shared.schemas.bridge import (
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-AMBER_P = reference_dir(REPO_ROOT) / "icra2021" / "amber_p.json"
 
 
 def free_port() -> int:
@@ -57,9 +56,7 @@ def free_port() -> int:
 
 @pytest.fixture(scope="module")
 def a_star() -> dict[str, Any]:
-    if not AMBER_P.exists():
-        pytest.skip(f"reference data absent: {AMBER_P}")
-    return load_released(AMBER_P, 19)
+    return released_gaits.entry("amber_p", 19)
 
 
 @dataclass

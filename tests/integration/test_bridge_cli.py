@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pytest
 
-from services.robot_bridge.gaits import reference_dir
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
@@ -41,8 +40,6 @@ def wait_port(port: int, timeout_s: float = 60.0) -> None:
 
 
 def test_bridge_sim_robot_and_robot_trial_commands(tmp_path: Path) -> None:
-    if not (reference_dir(REPO_ROOT) / "icra2021" / "amber_p.json").exists():
-        pytest.skip("reference data absent")
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     procs: list[subprocess.Popen[bytes]] = []

@@ -8,8 +8,10 @@ Poincare map at the post-impact state after 10 steps has its leading eigenvalue 
 
 Gaits whose released data do not close on themselves are detected from the data alone
 (:func:`simulate.closure_error`: the pre-impact pose ``(alpha[:, 5], pitch from PHIPF)``
-relabelled vs. the pose of ``x0``) and skipped with the reason; converged gaits close to
-<= 0.011 rad, the threshold is 0.015 rad.
+relabelled vs. the pose of ``x0``); converged gaits close to <= 0.011 rad, the threshold is
+0.015 rad. One released gait does not close (AMBER-P index 3, 0.020 rad): a property of the
+data, asserted by :func:`test_the_released_gait_that_does_not_close_is_detected`, and it is
+not walked.
 
 Later steps are not held to the 1 %: the released ``x0`` is the fixed point of the paper's
 13-node discretization, and the exact closed loop converges to its own fixed point nearby
@@ -20,8 +22,6 @@ Cost: ~3 s per gait. A representative subset runs by default; the rest is ``slow
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,33 +29,30 @@ import pytest
 
 from services.optimizer_worker import simulate as sim
 from services.optimizer_worker.verify import result_from_released
+from shared import released_gaits
 from shared.robot_model import AmberParams
 
-REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "icra2021"
 CLOSURE_THRESHOLD_RAD = 0.015
-#: Default-run subset: both a*, the worst-closing walking gait (AMBER-P 15), the slowest
-#: contracting gait (leading eigenvalue 0.84) and the one released gait that does not close.
-DEFAULT_SUBSET = {("amber_p", 19), ("amber_p", 15), ("amber_p", 3), ("amber_s", 26), ("amber_s", 9)}
-
-
-def _load(name: str) -> list[dict[str, Any]]:
-    path = REFERENCE / f"{name}.json"
-    if not path.exists():
-        return []
-    data = json.loads(path.read_text())
-    return [g for g in data["visited_actions"] if g["ipopt"]["success"] == 1]
+#: The released gaits whose data do not close on themselves (a property of the data).
+NOT_CLOSING = {("amber_p", 3)}
+#: Default-run subset: both a*, the worst-closing walking gait (AMBER-P 15) and the slowest
+#: contracting gait (leading eigenvalue 0.84).
+DEFAULT_SUBSET = {("amber_p", 19), ("amber_p", 15), ("amber_s", 26), ("amber_s", 9)}
 
 
 def _all_gaits() -> list[tuple[str, dict[str, Any]]]:
-    return [(name, g) for name in ("amber_p", "amber_s") for g in _load(name)]
+    return [
+        (name, g)
+        for name in released_gaits.EXPERIMENTS
+        for g in released_gaits.entries(name, converged_only=True)
+    ]
 
 
 def _cases() -> list[Any]:
-    gaits = _all_gaits()
-    if not gaits:
-        return [pytest.param(None, None, marks=pytest.mark.skip(reason=f"no data at {REFERENCE}"))]
     out = []
-    for name, g in gaits:
+    for name, g in _all_gaits():
+        if (name, g["index"]) in NOT_CLOSING:
+            continue
         slow = (name, g["index"]) not in DEFAULT_SUBSET
         marks = [pytest.mark.slow] if slow else []
         out.append(pytest.param(name, g, id=f"{name}-{g['index']}", marks=marks))
@@ -74,26 +71,28 @@ def params() -> AmberParams:
 
 def test_all_but_a_few_released_gaits_close_on_themselves(params: AmberParams) -> None:
     gaits = _all_gaits()
-    if not gaits:
-        pytest.skip(f"released gaits not found at {REFERENCE}")
     assert len(gaits) == 54  # 22 AMBER-P + 32 AMBER-S converged solves
-    errors = {f"{n}-{g['index']}": _closure(g, params) for n, g in gaits}
-    open_ = {k: round(v, 4) for k, v in errors.items() if v > CLOSURE_THRESHOLD_RAD}
-    assert len(open_) <= 2, open_
+    errors = {(n, g["index"]): _closure(g, params) for n, g in gaits}
+    open_ = {k for k, v in errors.items() if v > CLOSURE_THRESHOLD_RAD}
+    assert open_ == NOT_CLOSING, open_
     closed = [v for v in errors.values() if v <= CLOSURE_THRESHOLD_RAD]
     assert float(np.median(closed)) < 2e-3
+    assert max(closed) < 0.011
+
+
+def test_the_released_gait_that_does_not_close_is_detected(params: AmberParams) -> None:
+    """AMBER-P 3: its relabelled pre-impact pose misses x0 by 0.020 rad (released data)."""
+    gait = released_gaits.entry("amber_p", 3)
+    assert released_gaits.converged(gait)
+    assert _closure(gait, params) == pytest.approx(0.0199, abs=5e-4)
+    assert _closure(gait, params) > CLOSURE_THRESHOLD_RAD
 
 
 @pytest.mark.parametrize(("name", "gait"), _cases())
 def test_released_gait_walks_ten_steps(
     name: str, gait: dict[str, Any], params: AmberParams
 ) -> None:
-    closure = _closure(gait, params)
-    if closure > CLOSURE_THRESHOLD_RAD:
-        pytest.skip(
-            f"{name} index {gait['index']}: released data do not close on themselves "
-            f"(relabelled pre-impact pose differs from x0 by {closure:.3f} rad)"
-        )
+    assert _closure(gait, params) <= CLOSURE_THRESHOLD_RAD
     res = result_from_released(gait, params)
     ctrl = sim.default_controller(params, res.alpha, res.theta_plus, res.theta_minus)
     walk = sim.simulate_walk(ctrl, res.x0, n_steps=10, nominal_step_time_s=res.step_time_s)

@@ -2,33 +2,24 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared import bezier
 from services.optimizer_worker import simulate as sim
+from shared import released_gaits
 from shared.errors import InputError
 from shared.robot_model import ACTUATED, NQ, NU, NV, AmberParams
 
-REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "icra2021"
-
 
 def _gait(name: str, index: int) -> dict[str, Any]:
-    path = REFERENCE / f"{name}.json"
-    if not path.exists():
-        pytest.skip(f"released gaits not found at {path} (the shared reference data)")
-    return next(g for g in json.loads(path.read_text())["visited_actions"] if g["index"] == index)
+    return released_gaits.entry(name, index)
 
 
 def _controller(gait: dict[str, Any], biped: sim.PinnedBiped) -> sim.BezierController:
-    tp = gait["trajectory_params"]
-    alpha = bezier.paper_to_project_alpha(gait["bezier"]["matrix"])
-    return sim.BezierController(biped, alpha, tp["PHIP0"], tp["PHIPF"], epsilon=15.0)
+    return sim.BezierController.for_gait(biped, released_gaits.bezier_gait(gait), epsilon=15.0)
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +123,7 @@ def test_a_star_walks_ten_steps_and_is_stable(
     a_star: tuple[dict[str, Any], sim.BezierController],
 ) -> None:
     gait, ctrl = a_star
-    t_paper = gait["trajectory_params"]["T_v1"]
+    t_paper = released_gaits.bezier_gait(gait).step_time_s
     walk = sim.simulate_walk(ctrl, gait["x0"], n_steps=10, nominal_step_time_s=t_paper)
     assert not walk.fell and walk.n_completed == 10
     first = walk.steps[0]
@@ -186,10 +177,8 @@ def test_closure_error_flags_the_released_gait_that_does_not_close() -> None:
     params = AmberParams()
     for index, closes in ((19, True), (3, False)):
         gait = _gait("amber_p", index)
-        alpha = bezier.paper_to_project_alpha(gait["bezier"]["matrix"])
-        err = sim.closure_error(
-            alpha, gait["trajectory_params"]["PHIPF"], np.asarray(gait["x0"]), params
-        )
+        g = released_gaits.bezier_gait(gait)
+        err = sim.closure_error(g.alpha, g.theta_minus, g.x0, params)
         assert (err < 5e-3) == closes, (index, err)
 
 

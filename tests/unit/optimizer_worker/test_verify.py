@@ -8,8 +8,6 @@ released a* gait. The acceptance check on a gait solved by our optimizer is at t
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,19 +16,16 @@ from scipy.integrate import solve_ivp
 
 from services.optimizer_worker import simulate as sim
 from services.optimizer_worker import verify
+from shared import released_gaits
 from shared.errors import InputError, ModelMismatchError
 from shared.robot_model import NQ, AmberParams
 from shared.schemas.gait import EssentialValues, GaitResult, GaitTrajectory, SolverOptions
 
-REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "icra2021"
 A_STAR_P = [0.4399, 0.5425, 0.0759, -0.6040, 0.3190]
 
 
 def _gait(name: str, index: int) -> dict[str, Any]:
-    path = REFERENCE / f"{name}.json"
-    if not path.exists():
-        pytest.skip(f"released gaits not found at {path} (the shared reference data)")
-    return next(g for g in json.loads(path.read_text())["visited_actions"] if g["index"] == index)
+    return released_gaits.entry(name, index)
 
 
 @pytest.fixture(scope="module")

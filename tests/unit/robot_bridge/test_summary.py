@@ -8,12 +8,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from shared import bezier
 from services.robot_bridge.gaits import command_from_released
-from services.robot_bridge.sim_core import AmberSim
 from services.robot_bridge.sim_robot import frames_to_batch
 from services.robot_bridge.summary import TelemetryLog, TrialMetrics, output_errors, summarize
+from shared import bezier
 from shared.robot_model import AmberParams, build_pinocchio_model
+from shared.robot_sim import AmberSim
 from shared.schemas.bridge import EVENT_END, EVENT_STEP, Perturbation, TelemetryBatch
 
 PARAMS = AmberParams()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -12,18 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared import bezier
+from shared import bezier, released_gaits
 from shared.robot_model import NQ, AmberParams, swap_legs
-
-REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "icra2021"
 
 
 def _released(name: str) -> list[dict[str, Any]]:
-    path = REFERENCE / f"{name}.json"
-    if not path.exists():
-        pytest.skip(f"released gaits not found at {path} (the shared reference data)")
-    data = json.loads(path.read_text())
-    return [g for g in data["visited_actions"] if g["ipopt"]["success"] == 1]
+    return released_gaits.entries(name, converged_only=True)
 
 
 def _alpha(seed: int) -> np.ndarray:
@@ -122,9 +114,8 @@ def test_paper_to_project_ordering_against_released_x0(name: str) -> None:
         alpha = bezier.paper_to_project_alpha(gait["bezier"]["matrix"])
         x0 = np.asarray(gait["x0"])
         np.testing.assert_allclose(alpha[:, 0], x0[3:7], atol=2e-4, err_msg=str(gait["index"]))
-        tp = gait["trajectory_params"]
         # the phase of x0 is 0: tau(x0) = 0 with theta_plus = PHIP0
-        tau0 = bezier.phase(x0[:NQ], c, tp["PHIP0"], tp["PHIPF"])
+        tau0 = released_gaits.bezier_gait(gait).phase(x0[:NQ], c)
         assert abs(tau0) < 1e-3, gait["index"]
         # y_d(1) relabelled is close to the start pose (the gait closes on itself)
         end = np.zeros(NQ)

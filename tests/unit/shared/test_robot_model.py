@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
+from shared import released_gaits
 from shared.robot_model import (
     ACTUATED,
     JOINT_NAMES,
@@ -23,15 +22,9 @@ from shared.robot_model import (
     swap_legs,
 )
 
-REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "icra2021"
-
 
 def _released(name: str) -> list[dict[str, Any]]:
-    path = REFERENCE / f"{name}.json"
-    if not path.exists():
-        pytest.skip(f"released gaits not found at {path} (the shared reference data)")
-    data = json.loads(path.read_text())
-    return [g for g in data["visited_actions"] if g["ipopt"]["success"] == 1]
+    return released_gaits.entries(name, converged_only=True)
 
 
 def _toe(model: pin.Model, data: pin.Data, q: np.ndarray, frame: str) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The simulated robot's numerical core (services/robot_bridge/sim_core.py).
+"""The simulated robot's numerical core (shared/robot_sim.py).
 
 Independent references: H2's pinned-stance dynamics and controller
 (:class:`services.optimizer_worker.simulate.PinnedBiped`, ``BezierController``) and impact map
@@ -15,10 +15,17 @@ import pytest
 from services.optimizer_worker import simulate as ref
 from services.optimizer_worker.impact import impact_map
 from services.robot_bridge.gaits import command_from_released
-from services.robot_bridge.sim_core import LEFT, RIGHT, AmberSim, SimOptions
+from shared import released_gaits
 from shared.errors import InputError
 from shared.robot_model import AmberParams, swap_legs
+from shared.robot_sim import LEFT, RIGHT, AmberSim, SimOptions
 from shared.schemas.bridge import EVENT_END, EVENT_FALL, EVENT_STEP, GaitCommand, Perturbation
+
+
+@pytest.fixture(scope="module")
+def released_a_star() -> dict[str, Any]:
+    """AMBER-P a* (index 19) as released by the paper."""
+    return released_gaits.entry("amber_p", 19)
 
 
 def _run(sim: AmberSim, max_frames: int = 60_000) -> list[int]:
@@ -160,7 +167,7 @@ def test_a_hard_push_is_a_fall_and_a_light_one_is_survived(
     released_a_star: dict[str, Any],
 ) -> None:
     outcomes = {}
-    for force in (40.0, 400.0):
+    for force in (40.0, 200.0):  # 200 N: the largest push the schema accepts
         push = Perturbation(kind="push", start_s=2.0, duration_s=0.1, force_n=force)
         cmd = command_from_released(released_a_star, trial_id="p", n_steps=8,
                                     perturbations=[push])
@@ -169,7 +176,7 @@ def test_a_hard_push_is_a_fall_and_a_light_one_is_survived(
         _run(sim)
         assert sim.state is not None
         outcomes[force] = sim.state.fallen
-    assert outcomes == {40.0: False, 400.0: True}
+    assert outcomes == {40.0: False, 200.0: True}
 
 
 def test_low_friction_is_a_slip(released_a_star: dict[str, Any]) -> None:
@@ -208,20 +215,9 @@ def test_a_gait_for_another_model_is_refused(released_a_star: dict[str, Any]) ->
 
 
 def _released_cases() -> list[Any]:
-    import json
-    from pathlib import Path
-
-    from services.robot_bridge.gaits import reference_dir
-
-    ref = reference_dir(Path(__file__).resolve().parents[3]) / "icra2021"
     cases = []
-    for name in ("amber_p", "amber_s"):
-        path = ref / f"{name}.json"
-        if not path.exists():
-            return [pytest.param(None, None, marks=pytest.mark.skip(reason=f"no {path}"))]
-        for e in json.loads(path.read_text())["visited_actions"]:
-            if e["ipopt"]["success"] != 1:
-                continue
+    for name in released_gaits.EXPERIMENTS:
+        for e in released_gaits.entries(name, converged_only=True):
             default = (name, e["index"]) in {("amber_p", 19), ("amber_s", 26), ("amber_p", 3)}
             marks = [] if default else [pytest.mark.slow]
             cases.append(pytest.param(name, e, id=f"{name}-{e['index']}", marks=marks))

@@ -19,6 +19,12 @@ Controller (as on hardware, zero-order hold at the control rate): the Bezier vir
 leg is the right leg; either exact input-output linearization on the *nominal* model (rigid
 contact, no push, no belt acceleration) with ``y'' = -2 eps y' - eps^2 y``, or joint PD plus the
 model feed-forward. Torques are clipped to the torque limit.
+
+The KKT systems, the output laws, the actuation matrix, the hip height and the phase are
+:mod:`shared.robot_numerics` and :mod:`shared.bezier`, shared with the optimizer's verifier
+(:mod:`services.optimizer_worker.simulate`); this module keeps what differs: fixed-step
+semi-implicit Euler, the Baumgarte-stabilized (optionally compliant) contact with belt and push,
+clamped outputs in the stance-leg frame, and the fall criteria.
 """
 
 from __future__ import annotations
@@ -30,9 +36,9 @@ from typing import Annotated, Literal
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.linalg.lapack import dgesv as _dgesv
 
 from shared import bezier
+from shared import robot_numerics as rn
 from shared.errors import InputError
 from shared.robot_model import (
     ACTUATED,
@@ -55,18 +61,6 @@ from shared.schemas.bridge import EVENT_END, EVENT_FALL, EVENT_STEP, GaitCommand
 FloatArray = npt.NDArray[np.float64]
 
 RIGHT, LEFT = 0, 1
-
-
-def _solve(A: FloatArray, b: FloatArray) -> FloatArray:
-    """``A^-1 b`` by LAPACK ``dgesv`` (a quarter of ``numpy.linalg.solve``'s overhead at 9x9).
-
-    Raises:
-        numpy.linalg.LinAlgError: if ``A`` is singular.
-    """
-    _, _, x, info = _dgesv(A, b)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"singular system (dgesv info {info})")
-    return np.asarray(x, dtype=np.float64)
 
 
 class SimOptions(BaseModel):
@@ -136,10 +130,7 @@ class Frame:
 
 @dataclass
 class _Gait:
-    alpha: FloatArray
-    theta_plus: float
-    theta_minus: float
-    step_time_s: float
+    gait: bezier.BezierGait
     mode: Literal["io_linearization", "pd"]
     epsilon: float
     kp: float
@@ -214,9 +205,7 @@ class AmberSim:
         self.mu = self.options.friction_coefficient or self.params.friction_coefficient
         self.u_max = self.params.torque_limit_nm
         self._maps = _stance_maps(self.params.phase_coefficients())
-        self._B = np.zeros((NV, 4))
-        for j, joint in enumerate(ACTUATED):
-            self._B[joint, j] = 1.0
+        self._B = rn.actuation_matrix()
         self._zeros = np.zeros(NV)
         self._K = np.zeros((NV + 2, NV + 2))
         self._R = np.zeros((NV + 2, 6))
@@ -248,11 +237,9 @@ class AmberSim:
                 "solve the gait for this robot's model (see robot/info)",
             )
         g = command.gains
+        gait = command.bezier_gait()
         self._gait = _Gait(
-            alpha=command.alpha_array,
-            theta_plus=command.theta_plus,
-            theta_minus=command.theta_minus,
-            step_time_s=command.step_time_s,
+            gait=gait,
             mode=g.mode,
             epsilon=g.epsilon,
             kp=g.kp_nm_per_rad,
@@ -268,10 +255,9 @@ class AmberSim:
             belt=sorted(
                 (p.start_s, p.speed_mps) for p in command.perturbations if p.kind == "treadmill"
             ),
-            poly=bezier_power_coefficients(command.alpha_array),
+            poly=bezier_power_coefficients(gait.alpha),
         )
-        x0 = np.asarray(command.x0, dtype=float)
-        q0, v0 = x0[:NQ].copy(), x0[NQ:].copy()
+        q0, v0 = gait.x0[:NQ].copy(), gait.x0[NQ:].copy()
         if self.options.spring_feet:
             # start on the statically compressed spring (the whole weight on the stance foot)
             weight_n = self.params.total_mass_kg * self.params.gravity_mps2
@@ -317,9 +303,7 @@ class AmberSim:
         assert self.state is not None
         s, wb = self.state, self.options.baumgarte_omega_radps
         K, R = self._K, self._R  # preallocated; the blocks not written here stay zero
-        K[:NV, :NV] = kin.M
-        K[:NV, NV:] = -kin.J.T
-        K[NV:, :NV] = kin.J
+        rn.kkt_matrix(kin.M, kin.J, out=K)
         R[:NV, 0] = -kin.h
         R[NV:, 0] = -kin.drift
         R[:, 5] = 0.0
@@ -327,13 +311,12 @@ class AmberSim:
         v_err = kin.J @ s.v + np.array([s.belt_mps, 0.0])
         R[NV:, 5] = -2.0 * wb * v_err - wb * wb * (kin.p - s.contact_xz)
         R[NV, 5] -= belt_acc_mps2
-        return _solve(K, R)
+        return rn.solve(K, R)
 
     def phase(self, q: FloatArray, stance: int) -> float:
         """Phase ``tau(q)`` of the loaded gait with ``stance`` in stance [-] (not clamped)."""
         assert self._gait is not None
-        g = self._gait
-        return (float(self._maps[stance][1] @ q) - g.theta_plus) / (g.theta_minus - g.theta_plus)
+        return float(self._gait.gait.phase(q, self._maps[stance][1]))
 
     def outputs(
         self, q: FloatArray, v: FloatArray, stance: int
@@ -351,8 +334,8 @@ class AmberSim:
         assert self._gait is not None
         g = self._gait
         idx, c = self._maps[stance]
-        dtheta = g.theta_minus - g.theta_plus
-        tau_raw = (float(c @ q) - g.theta_plus) / dtheta
+        dtheta = g.gait.phase_range
+        tau_raw = self.phase(q, stance)
         tau = min(max(tau_raw, 0.0), 1.0)
         powers = tau ** self._pow
         yd = g.poly[0] @ powers
@@ -373,17 +356,13 @@ class AmberSim:
     ) -> FloatArray:
         assert self._gait is not None
         g = self._gait
-        A = Jy @ Au
         if g.mode == "io_linearization":
-            rhs = -2.0 * g.epsilon * dy - g.epsilon**2 * y - Jy @ a0 - dJv
-            u = _solve(A, rhs)
+            u = rn.io_linearization(y, dy, Jy, dJv, a0, Au, g.epsilon)
         else:
-            u = np.zeros(4)
-            if g.feedforward:
-                u = _solve(A, -Jy @ a0 - dJv)
-            idx = self._maps[stance][0]
-            for i, qi in enumerate(idx):
-                u[qi - 3] += -g.kp * y[i] - g.kd * dy[i]
+            actuator = [ACTUATED.index(qi) for qi in self._maps[stance][0]]
+            u = rn.pd_feedforward(
+                y, dy, Jy, dJv, a0, Au, actuator, kp=g.kp, kd=g.kd, feedforward=g.feedforward
+            )
         return np.minimum(np.maximum(u, -self.u_max), self.u_max)
 
     def _push(self, t: float) -> float:
@@ -472,10 +451,7 @@ class AmberSim:
             fz = 0.0
             if kin.p[1] > o.spring_liftoff_m:
                 self._fall("spring stance foot left the ground")
-        K = np.zeros((NV + 1, NV + 1))
-        K[:NV, :NV] = kin.M
-        K[:NV, NV:] = -Jx.T
-        K[NV:, :NV] = Jx
+        K = rn.kkt_matrix(kin.M, Jx)
         tau_ext = np.zeros(NV)
         tau_ext[BASE_X] = push
         rhs = np.concatenate([
@@ -483,7 +459,7 @@ class AmberSim:
             [-kin.drift[0] - 2.0 * wb * (float(Jx[0] @ s.v) + s.belt_mps)
              - wb * wb * (kin.p[0] - s.contact_xz[0]) - belt_acc],
         ])
-        sol = _solve(K, rhs)
+        sol = rn.solve(K, rhs)
         self._friction(abs(float(sol[NV])), fz, self.dt_s / o.substeps)
         return np.asarray(sol[:NV])
 
@@ -516,16 +492,9 @@ class AmberSim:
         """Rigid plastic impact of the swing toe; the swing leg becomes the stance leg."""
         assert self.state is not None
         s = self.state
-        M, J = kin.M, kin.J_swing
         rows = 1 if self.options.spring_feet else 2  # a spring foot takes the vertical impact
-        J = J[:rows]
-        K = np.zeros((NV + rows, NV + rows))
-        K[:NV, :NV] = M
-        K[:NV, NV:] = -J.T
-        K[NV:, :NV] = J
-        rhs = np.concatenate([M @ s.v, [-s.belt_mps, 0.0][:rows]])
-        sol = _solve(K, rhs)
-        s.v, impulse = sol[:NV], sol[NV:]
+        ground = np.array([-s.belt_mps, 0.0][:rows])
+        s.v, impulse = rn.impact_kkt(kin.M, kin.J_swing[:rows], s.v, ground)
         if rows == 2:
             if impulse[1] <= 0.0:
                 self._fall("impact impulse pulls the toe into the ground (non-physical touchdown)")
@@ -550,12 +519,12 @@ class AmberSim:
         if not math.isfinite(float(s.q.sum() + s.v.sum())):
             self._fall("state is not finite")
             return
-        hip_z = float(s.q[BASE_Z]) - prm.torso_length_m * math.cos(float(s.q[BASE_PITCH]))
+        hip_z = rn.hip_height_m(s.q, prm)
         if hip_z < o.min_hip_height_m:
             self._fall(f"hip height {hip_z:.3f} m below {o.min_hip_height_m} m")
         elif abs(s.q[BASE_PITCH]) > o.max_pitch_rad:
             self._fall(f"torso pitch {s.q[BASE_PITCH]:.2f} rad beyond {o.max_pitch_rad} rad")
-        elif s.t_s - s.step_start_s > o.max_step_time_factor * self._gait.step_time_s:
+        elif s.t_s - s.step_start_s > o.max_step_time_factor * self._gait.gait.step_time_s:
             self._fall(
                 f"no touchdown for {s.t_s - s.step_start_s:.2f} s "
                 f"(> {o.max_step_time_factor} x step time): stalled"
@@ -568,7 +537,7 @@ class AmberSim:
     def _knee_heights(self) -> tuple[float, float]:
         assert self.state is not None
         q, p = self.state.q.tolist(), self.params
-        hip = q[BASE_Z] - p.torso_length_m * math.cos(q[BASE_PITCH])
+        hip = rn.hip_height_m(self.state.q, p)
         left = hip - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[LEFT_HIP])
         right = hip - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[RIGHT_HIP])
         return left, right
