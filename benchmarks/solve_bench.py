@@ -15,7 +15,7 @@ What it measures (issue 2, "Performance"):
 * MCOT gap on a subset: our exact MCOT relative to a long, tight reference solve of the same
   action (IPOPT tol 1e-8, 3000 iterations, MCOT smoothing 0.01 W instead of 0.3 W, best of a
   start from our solution and a cold start).
-* The paper's released figures (``../shared/reference/icra2021``): per-execution solve time and
+* The paper's released figures (``shared/data/icra2021``): per-execution solve time and
   iterations, success counts; and our step time beside ``T_v1`` for the paper's successfully
   solved AMBER-P actions.
 
@@ -30,7 +30,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -41,11 +40,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from services.optimizer_worker.solver import GaitSolver  # noqa: E402
+from shared import released_gaits  # noqa: E402
 from shared.action_space import ActionSpace  # noqa: E402
 from shared.robot_model import AmberParams  # noqa: E402
 from shared.schemas.gait import GaitResult, SolverOptions  # noqa: E402
 
-REFERENCE = REPO.parent / "shared" / "reference" / "icra2021"
 TARGETS = {
     "warm median [s]": 1.0,
     "cold median [s]": 3.0,
@@ -73,13 +72,8 @@ def _nearest(action: np.ndarray, solved: list[GaitResult], space: ActionSpace) -
 def _paper_figures() -> None:
     print("\n== paper's released figures (IPOPT + MA57, 13 nodes, 500-iteration cap) ==")
     for name in ("amber_p", "amber_s"):
-        path = REFERENCE / f"{name}.json"
-        if not path.exists():
-            print(f"{name}: {path} not found, skipped")
-            continue
-        data = json.loads(path.read_text())
         times, iters, ok, total = [], [], 0, 0
-        for entry in data["visited_actions"]:
+        for entry in released_gaits.entries(name):
             for ex in entry["executions"]:
                 times.append(float(ex["solve_time_s"]))
                 iters.append(float(ex["ipopt_iterations"]))
@@ -163,15 +157,10 @@ def _mcot_gap(
 
 
 def _paper_actions(solver: GaitSolver, space: ActionSpace) -> None:
-    path = REFERENCE / "amber_p.json"
-    if not path.exists():
-        print(f"\n{path} not found: paper-action comparison skipped")
-        return
-    data = json.loads(path.read_text())
     print("\n== the paper's successfully solved AMBER-P actions: our step time vs T_v1 ==")
     rel = []
     solved: list[GaitResult] = []
-    for entry in data["visited_actions"]:
+    for entry in released_gaits.entries("amber_p"):
         if entry["ipopt"]["status"] != 0:
             continue
         a = np.asarray(entry["action"])
@@ -179,7 +168,7 @@ def _paper_actions(solver: GaitSolver, space: ActionSpace) -> None:
         r = solver.solve(a, warm_start=warm)
         if not r.success:
             r = solver.solve(a)
-        T_paper = float(entry["trajectory_params"]["T_v1"])
+        T_paper = released_gaits.bezier_gait(entry).step_time_s
         line = (
             f"#{entry['index']:2d} {np.round(a, 3)}  ours T {r.step_time_s:.4f} s "
             f"({'ok' if r.success else 'FAIL ' + r.status})  paper T_v1 {T_paper:.4f} s"
