@@ -1,8 +1,11 @@
 """The learner's side of the bridge protocol: send gaits and trial control, wait for summaries.
 
-A thin, blocking client over a zenoh session; it records every ``trial/state``,
-``trial/summary`` and ``errors`` message of its robot so callers (the learner, tests, the
-benchmark) can wait for them.
+A thin, blocking client over a zenoh session; it records the ``trial/state`` and
+``trial/summary`` messages of the trials it runs, and the last ``errors`` of its robot, so
+callers (the learner, tests, the benchmark) can wait for them. It keeps a trial's states only
+once it sent that trial's gait, and its summary only once it started it: a message for a trial
+it did not start, or one that arrived early, is dropped (never stored, so memory stays bounded
+whatever is published).
 """
 
 from __future__ import annotations
@@ -25,6 +28,9 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 
+#: The robot's last error reports kept (older ones are dropped).
+MAX_ERRORS_KEPT = 256
+
 
 class RobotClient(JsonInbox):
     """Learner-side client of one robot's bridge.
@@ -45,21 +51,28 @@ class RobotClient(JsonInbox):
         self.states: list[TrialState] = []
         self.summaries: list[TrialSummary] = []
         self.errors: list[ErrorReport] = []
+        #: Trials this client sent a gait for, and those it started.
+        self.sent: set[str] = set()
+        self.started: set[str] = set()
 
     def start(self) -> RobotClient:
         s, k = self.session, self.key
         self._pub_gait = reliable_publisher(s, k[keys.GAIT_LEAF], command=True)
         self._pub_ctl = reliable_publisher(s, k[keys.CONTROL_LEAF], urgent=True)
         self._entities += [self._pub_gait, self._pub_ctl]
-        self._subscribe(k[keys.TRIAL_STATE_LEAF], TrialState, self.states)
-        self._subscribe(k[keys.TRIAL_SUMMARY_LEAF], TrialSummary, self.summaries)
-        self._subscribe(k[keys.ERRORS_LEAF], ErrorReport, self.errors)
+        self._subscribe(k[keys.TRIAL_STATE_LEAF], TrialState, self.states,
+                        accept=lambda m: m.trial_id in self.sent)
+        self._subscribe(k[keys.TRIAL_SUMMARY_LEAF], TrialSummary, self.summaries,
+                        accept=lambda m: m.trial_id in self.started)
+        self._subscribe(k[keys.ERRORS_LEAF], ErrorReport, self.errors, max_kept=MAX_ERRORS_KEPT)
         return self
 
     # ---- sending ---------------------------------------------------------------------------
     def send_gait(self, command: GaitCommand) -> None:
-        """Publish a gait (stamped with the send time)."""
+        """Publish a gait (stamped with the send time); from now on its trial's states count."""
         cmd = command.model_copy(update={"sent_at_unix_s": time.time()})
+        with self._cond:
+            self.sent.add(cmd.trial_id)
         self._pub_gait.put(cmd.model_dump_json())
 
     def control(
@@ -68,10 +81,22 @@ class RobotClient(JsonInbox):
         trial_id: str | None = None,
         reason: str = "",
     ) -> None:
-        """Publish ``start``, ``stop`` or ``estop``."""
+        """Publish ``start``, ``stop`` or ``estop``; after ``start`` its trial's summary counts.
+
+        Raises:
+            InputError: ``start`` of a trial whose gait this client did not send.
+        """
         msg = TrialControl(
             trial_id=trial_id, command=command, reason=reason, sent_at_unix_s=time.time()
         )
+        if command == "start":
+            with self._cond:
+                if trial_id not in self.sent:
+                    from shared.errors import InputError
+
+                    raise InputError("trial_id", f"{trial_id!r} was not sent by this client",
+                                     "send its gait first (send_gait or run_trial)")
+                self.started.add(trial_id)
         self._pub_ctl.put(msg.model_dump_json())
 
     def put_raw(self, leaf: str, payload: bytes) -> None:

@@ -243,8 +243,18 @@ class JsonInbox:
         model: type[M],
         store: list[M],
         on_message: Callable[[M], None] | None = None,
+        *,
+        accept: Callable[[M], bool] | None = None,
+        max_kept: int | None = None,
     ) -> None:
-        """Record every valid ``model`` message on ``key`` in ``store`` (invalid ones dropped)."""
+        """Record every valid ``model`` message on ``key`` in ``store`` (invalid ones dropped).
+
+        Args:
+            accept: keep only the messages it returns True for (called under the inbox's lock,
+                so it sees what the sending methods registered before they published).
+            max_kept: keep at most this many, dropping the oldest (bounded memory whatever
+                arrives).
+        """
 
         def handler(sample: Any) -> None:
             try:
@@ -252,7 +262,11 @@ class JsonInbox:
             except ValueError:
                 return
             with self._cond:
+                if accept is not None and not accept(msg):
+                    return
                 store.append(msg)
+                if max_kept is not None and len(store) > max_kept:
+                    del store[: len(store) - max_kept]
                 self._cond.notify_all()
             if on_message is not None:
                 on_message(msg)
