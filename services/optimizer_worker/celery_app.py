@@ -18,7 +18,7 @@ from typing import Any
 from celery import Celery
 
 from services.optimizer_worker import tasks
-from services.optimizer_worker.client import client_config
+from services.optimizer_worker.client import client_config, make_client_app
 from services.optimizer_worker.settings import WorkerSettings
 
 
@@ -56,16 +56,15 @@ def celery_config(settings: WorkerSettings) -> dict[str, Any]:
 
 
 def make_app(settings: WorkerSettings) -> Celery:
-    """Build the workers' Celery app for ``settings`` with the ``solve_gait`` task registered
-    (clients publish with :func:`services.optimizer_worker.client.make_client_app` instead).
+    """The workers' Celery app for ``settings``: the client app
+    (:func:`services.optimizer_worker.client.make_client_app`, which clients use alone) with the
+    workers' configuration and the ``solve_gait`` task registered.
 
     Raises:
         InputError: ``settings`` is an unsafe deployed profile (see
             :meth:`WorkerSettings.check_safe`).
     """
-    settings.check_safe()
-    app = Celery("gaitpref", set_as_current=False)
+    app = make_client_app(settings)
     app.conf.update(celery_config(settings))
-    app.gaitpref_settings = settings
     tasks.register(app, settings)
     return app

@@ -97,7 +97,7 @@ def make_client_app(settings: OptimizerClientSettings) -> Celery:
             :meth:`OptimizerClientSettings.check_safe`).
     """
     settings.check_safe()
-    app = Celery("gaitpref-client", set_as_current=False)
+    app = Celery("gaitpref", set_as_current=False)
     app.conf.update(client_config(settings))
     app.gaitpref_settings = settings
     return app
