@@ -10,8 +10,14 @@ Safety:
 * a watchdog aborts a running trial (emergency stop to the robot, summary with outcome
   ``watchdog``) when telemetry stops for longer than ``watchdog_timeout_s``, when the first frame
   does not come within ``start_timeout_s`` or when the robot's liveliness token disappears;
+* while a started trial is accepted or running, the bridge sends the controller a
+  ``robot/heartbeat`` every ``heartbeat_period_s``; the controller stops the trial itself when
+  the heartbeats or the bridge's liveliness token ``alive/bridge`` disappear
+  (:mod:`services.robot_bridge.supervision`), so a dead or hung bridge never leaves the robot
+  walking unsupervised;
 * a malformed message on any key is rejected with a logged reason and an ``errors`` report; no
-  handler lets an exception escape.
+  handler lets an exception escape. A malformed ``control`` message that asks for ``estop`` is
+  still relayed as an emergency stop (fail safe).
 """
 
 from __future__ import annotations
@@ -25,17 +31,11 @@ from typing import TYPE_CHECKING, Any
 
 from services.robot_bridge.settings import BridgeSettings
 from services.robot_bridge.summary import TelemetryLog, TrialMetrics, summarize
-from services.robot_bridge.transport import (
-    describe_error,
-    error_report,
-    parse_json,
-    reliable_publisher,
-    undeclare_all,
-)
 from shared import keys
 from shared.errors import InputError
 from shared.robot_model import AmberParams, build_pinocchio_model
 from shared.schemas.bridge import (
+    BridgeHeartbeat,
     GaitCommand,
     RobotInfo,
     RobotStatus,
@@ -44,7 +44,16 @@ from shared.schemas.bridge import (
     TrialState,
     TrialStateName,
     TrialSummary,
+    asks_for_estop,
+    clip_reason,
     decode_telemetry,
+)
+from shared.transport import (
+    describe_error,
+    error_report,
+    parse_json,
+    reliable_publisher,
+    undeclare_all,
 )
 
 if TYPE_CHECKING:
@@ -114,18 +123,21 @@ class Bridge:
         self._closed = threading.Event()
         self._entities: list[Any] = []
         self._watchdog: threading.Thread | None = None
+        self._heartbeat: threading.Thread | None = None
+        self.heartbeats_sent = 0
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self) -> Bridge:
         s, k = self.session, self.key
         self._pub_robot_gait = reliable_publisher(s, k[keys.ROBOT_GAIT_LEAF], command=True)
         self._pub_robot_ctl = reliable_publisher(s, k[keys.ROBOT_CONTROL_LEAF], urgent=True)
+        self._pub_heartbeat = reliable_publisher(s, k[keys.ROBOT_HEARTBEAT_LEAF], urgent=True)
         self._pub_state = reliable_publisher(s, k[keys.TRIAL_STATE_LEAF])
         self._pub_summary = reliable_publisher(s, k[keys.TRIAL_SUMMARY_LEAF])
         self._pub_err = reliable_publisher(s, k[keys.ERRORS_LEAF])
         self._entities += [
-            self._pub_robot_gait, self._pub_robot_ctl, self._pub_state, self._pub_summary,
-            self._pub_err,
+            self._pub_robot_gait, self._pub_robot_ctl, self._pub_heartbeat, self._pub_state,
+            self._pub_summary, self._pub_err,
         ]
         handlers = {
             keys.GAIT_LEAF: self._on_gait,
@@ -144,6 +156,10 @@ class Bridge:
         self._entities.append(s.liveliness().declare_token(k[keys.ALIVE_BRIDGE_LEAF]))
         self._watchdog = threading.Thread(target=self._watch, name="bridge-watchdog", daemon=True)
         self._watchdog.start()
+        self._heartbeat = threading.Thread(
+            target=self._beat, name="bridge-heartbeat", daemon=True
+        )
+        self._heartbeat.start()
         if self.robot_model_id is None:
             threading.Thread(target=self.query_robot_info, name="bridge-info", daemon=True).start()
         log.info("bridge for robot %s up", self.robot_id)
@@ -151,8 +167,9 @@ class Bridge:
 
     def close(self) -> None:
         self._closed.set()
-        if self._watchdog is not None:
-            self._watchdog.join(timeout=2.0)
+        for thread in (self._watchdog, self._heartbeat):
+            if thread is not None:
+                thread.join(timeout=2.0)
         undeclare_all(self._entities)
 
     def __enter__(self) -> Bridge:
@@ -196,6 +213,7 @@ class Bridge:
         self, key: str, reason: str, payload: bytes = b"", trial_id: str | None = None
     ) -> None:
         self.rejected += 1
+        reason = clip_reason(reason)
         log.warning("rejected message on %s: %s", key, reason)
         report = error_report(
             robot_id=self.robot_id, source="bridge", key_expr=key, reason=reason,
@@ -248,6 +266,11 @@ class Bridge:
         try:
             ctl = parse_json(TrialControl, payload)
         except ValueError as exc:
+            if asks_for_estop(payload):  # fail safe: a malformed estop still stops the robot
+                reason = clip_reason(f"malformed estop relayed: {describe_error(exc)}")
+                self._pub_robot_ctl.put(TrialControl(command="estop", reason=reason)
+                                        .model_dump_json())
+                log.warning("emergency stop (malformed request): %s", reason)
             self._reject(key, describe_error(exc), payload)
             return
         if ctl.command == "estop":
@@ -350,6 +373,33 @@ class Bridge:
         log.error("trial %s aborted: %s", trial.command.trial_id, reason)
         self._finish(trial, "watchdog", reason)
 
+    def _beat(self) -> None:
+        """Send ``robot/heartbeat`` for the supervised trial every ``heartbeat_period_s``: from
+        the relayed ``start`` while the trial is accepted or running."""
+        period = self.settings.heartbeat_period_s
+        seq = 0
+        beating: str | None = None
+        while not self._closed.wait(period):
+            with self._lock:
+                trial = self.trial
+                supervised = (
+                    trial is not None and trial.started_at is not None
+                    and trial.state in ("accepted", "running")
+                )
+                tid = trial.command.trial_id if supervised and trial is not None else None
+            if tid is None:
+                beating = None
+                continue
+            if tid != beating:
+                beating, seq = tid, 0
+            beat = BridgeHeartbeat(
+                robot_id=self.robot_id, trial_id=tid, seq=seq, period_s=period,
+                sent_at_unix_s=time.time(),
+            )
+            self._pub_heartbeat.put(beat.model_dump_json())
+            self.heartbeats_sent += 1
+            seq += 1
+
     def _watch(self) -> None:
         period = self.settings.watchdog_period_s
         while not self._closed.wait(period):
@@ -388,15 +438,24 @@ def _payload(sample: Any) -> bytes:
 
 def run(*, settings: BridgeSettings, stop: threading.Event | None = None) -> None:
     """Open a session and run the bridge until ``stop`` is set (or SIGTERM / Ctrl-C)."""
-    from services.robot_bridge.transport import serve
+    from shared.transport import serve
 
     serve(settings.zenoh, lambda session: Bridge(session, settings), stop=stop)
 
 
 def main() -> None:
-    """``python -m services.robot_bridge.bridge``: settings from the environment."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    run(settings=BridgeSettings())
+    """``python -m services.robot_bridge.bridge``: settings from the environment, inside the
+    project's one error boundary (exit status :class:`shared.cli.ExitStatus`)."""
+    import sys
+
+    from shared.cli import build_settings, run_guarded
+
+    def body() -> None:
+        settings = build_settings(BridgeSettings)
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        run(settings=settings)
+
+    sys.exit(int(run_guarded(body)))
 
 
 if __name__ == "__main__":

@@ -4,6 +4,12 @@ Subscribes ``robot/gait`` and ``robot/control``, answers ``robot/info``, declare
 token ``alive/robot``, streams binary telemetry on ``robot/telemetry`` (1 kHz frames, batched)
 and publishes a :class:`~shared.schemas.bridge.RobotStatus` on every trial transition. The
 numerics are :class:`shared.robot_sim.AmberSim`; this module is the thin edge.
+
+Watchdog (:mod:`services.robot_bridge.supervision`): a trial starts only while the bridge's
+liveliness token ``alive/bridge`` is present, and stops as an emergency stop (status
+``estopped``, reason ``watchdog: ...``) when that token disappears or the bridge's
+``robot/heartbeat`` for the trial is silent for ``supervision_timeout_s``. A control message
+that fails validation but asks for ``estop`` still stops the trial (fail safe).
 """
 
 from __future__ import annotations
@@ -18,27 +24,31 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from services.robot_bridge.settings import SimRobotSettings
-from services.robot_bridge.transport import (
-    describe_error,
-    error_report,
-    parse_json,
-    reliable_publisher,
-    telemetry_publisher,
-    undeclare_all,
-)
+from services.robot_bridge.supervision import SupervisionWatchdog
 from shared import keys
 from shared.errors import GaitprefError
 from shared.robot_model import AmberParams
 from shared.robot_sim import AmberSim, Frame
 from shared.schemas.bridge import (
     EVENT_END,
+    BridgeHeartbeat,
     GaitCommand,
     RobotInfo,
     RobotStateName,
     RobotStatus,
     TelemetryBatch,
     TrialControl,
+    asks_for_estop,
+    clip_reason,
     encode_telemetry,
+)
+from shared.transport import (
+    describe_error,
+    error_report,
+    parse_json,
+    reliable_publisher,
+    telemetry_publisher,
+    undeclare_all,
 )
 
 if TYPE_CHECKING:
@@ -141,6 +151,9 @@ class SimRobot:
         self._closed = threading.Event()
         self._entities: list[Any] = []
         self.trials_run = 0
+        self.watchdog = SupervisionWatchdog(timeout_s=settings.supervision_timeout_s)
+        #: The last status published (for tests and health checks).
+        self.last_status: RobotStatus | None = None
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self) -> SimRobot:
@@ -150,8 +163,14 @@ class SimRobot:
         self._pub_err = reliable_publisher(s, k[keys.ERRORS_LEAF])
         self._entities += [self._pub_tel, self._pub_status, self._pub_err]
         for leaf, fn in ((keys.ROBOT_GAIT_LEAF, self._on_gait),
-                         (keys.ROBOT_CONTROL_LEAF, self._on_control)):
+                         (keys.ROBOT_CONTROL_LEAF, self._on_control),
+                         (keys.ROBOT_HEARTBEAT_LEAF, self._on_heartbeat)):
             self._entities.append(s.declare_subscriber(k[leaf], self._guard(fn)))
+        self._entities.append(
+            s.liveliness().declare_subscriber(
+                k[keys.ALIVE_BRIDGE_LEAF], self._guard(self._on_bridge_alive), history=True
+            )
+        )
         self._entities.append(s.declare_queryable(k[keys.ROBOT_INFO_LEAF], self._on_info))
         self._entities.append(s.liveliness().declare_token(k[keys.ALIVE_ROBOT_LEAF]))
         self._status("idle")
@@ -202,6 +221,7 @@ class SimRobot:
         return handler
 
     def _reject(self, key: str, reason: str, payload: bytes, trial_id: str | None = None) -> None:
+        reason = clip_reason(reason)
         log.warning("rejected message on %s: %s", key, reason)
         report = error_report(
             robot_id=self.settings.robot_id, source="robot", key_expr=key, reason=reason,
@@ -236,6 +256,8 @@ class SimRobot:
         try:
             ctl = parse_json(TrialControl, payload)
         except ValueError as exc:
+            if asks_for_estop(payload):  # fail safe: a malformed estop still stops
+                self._estop.set()
             self._reject(key, describe_error(exc), payload)
             return
         if ctl.command == "estop":
@@ -258,6 +280,12 @@ class SimRobot:
                     payload, ctl.trial_id,
                 )
                 return
+            if not self.watchdog.bridge_alive:
+                self._reject(
+                    key, "no bridge supervises this robot (its liveliness token alive/bridge "
+                    "is absent): start trials through the bridge", payload, ctl.trial_id,
+                )
+                return
             self._stop.clear()
             self._estop.clear()
             self._loaded = None
@@ -266,6 +294,23 @@ class SimRobot:
                 daemon=True,
             )
             self._thread.start()
+
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        try:
+            beat = parse_json(BridgeHeartbeat, payload)
+        except ValueError as exc:
+            self._reject(str(sample.key_expr), describe_error(exc), payload)
+            return
+        self.watchdog.beat(beat.trial_id, self.clock())
+
+    def _on_bridge_alive(self, sample: zenoh.Sample) -> None:
+        import zenoh
+
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.watchdog.set_bridge_alive(alive)
+        if not alive:
+            log.warning("the bridge's liveliness token disappeared")
 
     def _on_info(self, query: zenoh.Query) -> None:
         query.reply(self.key[keys.ROBOT_INFO_LEAF], self.info().model_dump_json())
@@ -276,8 +321,9 @@ class SimRobot:
     ) -> None:
         msg = RobotStatus(
             robot_id=self.settings.robot_id, model_id=self.sim.model_id, trial_id=trial_id,
-            state=state, reason=reason, t_s=t_s, steps=steps, frames_sent=frames,
+            state=state, reason=clip_reason(reason), t_s=t_s, steps=steps, frames_sent=frames,
         )
+        self.last_status = msg
         self._pub_status.put(msg.model_dump_json())
 
     # ---- the control loop ------------------------------------------------------------------
@@ -289,6 +335,7 @@ class SimRobot:
             self._status("idle", trial_id=tid, reason=str(exc))
             return
         self.trials_run += 1
+        self.watchdog.arm(tid, self.clock())
         self._status("running", trial_id=tid)
         rtf = self.settings.real_time_factor
         per_batch = self.settings.frames_per_batch
@@ -302,6 +349,11 @@ class SimRobot:
         while True:
             if self._estop.is_set():
                 state, reason = "estopped", "emergency stop"
+                break
+            unsupervised = self.watchdog.check(self.clock())
+            if unsupervised is not None:
+                state, reason = "estopped", unsupervised
+                log.error("trial %s stopped: %s", tid, unsupervised)
                 break
             frame = self.sim.step()
             buf.add(frame)
@@ -326,6 +378,7 @@ class SimRobot:
             self._pub_tel.put(buf.take(tid, seq0))
             seq0 += n
         # an emergency stop zeroes the torques at once; the frames already sent stay valid
+        self.watchdog.disarm()
         self._status(
             state, trial_id=tid, reason=reason, t_s=sim_state.t_s, steps=sim_state.steps,
             frames=seq0,
@@ -336,15 +389,24 @@ class SimRobot:
 
 def run(*, settings: SimRobotSettings, stop: threading.Event | None = None) -> None:
     """Serve as the simulated robot until ``stop`` is set (or SIGTERM / Ctrl-C)."""
-    from services.robot_bridge.transport import serve
+    from shared.transport import serve
 
     serve(settings.zenoh, lambda session: SimRobot(session, settings), stop=stop)
 
 
 def main() -> None:
-    """``python -m services.robot_bridge.sim_robot``: settings from the environment."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    run(settings=SimRobotSettings())
+    """``python -m services.robot_bridge.sim_robot``: settings from the environment, inside the
+    project's one error boundary (exit status :class:`shared.cli.ExitStatus`)."""
+    import sys
+
+    from shared.cli import build_settings, run_guarded
+
+    def body() -> None:
+        settings = build_settings(SimRobotSettings)
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        run(settings=settings)
+
+    sys.exit(int(run_guarded(body)))
 
 
 if __name__ == "__main__":

@@ -165,7 +165,8 @@ def test_spring_feet_robot_walks_the_rigid_gait_differently(a_star: dict[str, An
 def test_wrong_alpha_falls_and_is_reported_as_a_fall(a_star: dict[str, Any]) -> None:
     with rig("it-fall") as r:
         good = command_from_released(a_star, trial_id="bad-1", n_steps=20)
-        bad = good.model_copy(update={"alpha": a_star["bezier"]["matrix"]})  # paper row order
+        # the curve run backwards in phase: within the joint limits, but no gait
+        bad = good.model_copy(update={"alpha": [row[::-1] for row in good.alpha]})
         summary = r.client.run_trial(bad, timeout_s=60)
         assert isinstance(summary, TrialSummary)
         assert summary.fell and not summary.walked and summary.outcome == "fell"
@@ -205,12 +206,21 @@ def test_telemetry_burst_at_1khz_real_time_arrives_without_loss(a_star: dict[str
         assert duration_s - 0.1 < arrivals[-1] - arrivals[0] < duration_s + 1.0
 
 
-def test_a_slow_telemetry_listener_never_stalls_the_robot(a_star: dict[str, Any]) -> None:
+def test_a_slow_telemetry_listener_never_stalls_the_robot(
+    a_star: dict[str, Any], tmp_path: Path
+) -> None:
     """Telemetry is congestion-control DROP: with a listener 20x too slow for it, the robot
-    keeps its real-time pace and the bridge still gets every frame."""
+    keeps its real-time pace and the bridge still gets every frame.
+
+    The robot runs as its own process, as deployed: zenoh's receive threads are shared by the
+    sessions of one process, so an in-process listener that blocks them would also delay the
+    robot's own heartbeat subscription (and its watchdog would rightly stop the trial)."""
     duration_s = 2.0
-    with rig("it-slow", real_time_factor=1.0) as r, \
+    with rig("it-slow", real_time_factor=1.0, in_process_robot=False) as r, \
+            robot_process(r.endpoint, "it-slow", tmp_path / "robot.log"), \
             open_session(ZenohSettings(mode="client", connect=[r.endpoint])) as slow_session:
+        _wait(lambda: r.bridge.robot_model_id is not None and r.bridge.robot_alive, 60.0,
+              "robot process")
         seen: list[int] = []
 
         def slow(sample: Any) -> None:
