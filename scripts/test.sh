@@ -17,3 +17,8 @@ venv="${GAITPREF_VENV:-$root/.venv}"
 "$venv/bin/mypy"
 "$venv/bin/lint-imports"
 "$venv/bin/python" -m pytest "$@"
+# The compose stack with a real Docker engine, after pytest so its log stands apart (README,
+# "Deployment"; root, installs Docker if missing). GAITPREF_COMPOSE_SMOKE=0 skips it.
+if [ "${GAITPREF_COMPOSE_SMOKE:-1}" != 0 ]; then
+  bash scripts/compose-smoke.sh
+fi

@@ -1,0 +1,278 @@
+#!/usr/bin/env bash
+# Smoke test of the compose stack with a real Docker engine (CI runs it from scripts/test.sh).
+#
+# Builds the images (on the local Debian base unless GAITPREF_BASE_IMAGE is given), brings up
+# Redis, the zenoh router, 2 optimizer workers, the bridge, the simulated robot and the
+# experiment service (3 iterations), SIGKILLs a worker container in the middle of a solve,
+# answers every prompt with `gaitpref prefer` from one-off operator containers, and checks that
+# the experiment finished with every gait solved and the killed worker's task solved by the
+# other. `down -v` at the end, whatever happened; exit 0 only if every step passed.
+#
+# As root on a Debian machine: installs docker.io, docker-compose and debootstrap if missing,
+# starts dockerd if none runs (and stops it at the end, by pid). Same compose.yaml as the world:
+# only build arguments and environment differ. Knobs (environment):
+#   GAITPREF_BASE_IMAGE, GAITPREF_REDIS_BASE_IMAGE  base images (default: local/debian:bookworm,
+#       built by scripts/docker-base-image.sh, cached: debootstrap only when it is missing)
+#   GAITPREF_SMOKE_KEEP_IMAGES=0  also remove the built images at the end (default: keep, cache)
+set -uo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+project="gaitpref-smoke"
+local_base="local/debian:bookworm"
+export GAITPREF_BASE_IMAGE="${GAITPREF_BASE_IMAGE:-$local_base}"
+export GAITPREF_REDIS_BASE_IMAGE="${GAITPREF_REDIS_BASE_IMAGE:-$local_base}"
+export GAITPREF_IMAGE_TAG="${GAITPREF_IMAGE_TAG:-smoke}"
+export EXPERIMENT_ID="smoke-$(date +%s)"
+export ROBOT_ID="amber3m-smoke"
+export SIM_REAL_TIME_FACTOR=0
+export GAITPREF_CONCURRENCY=1
+export GAITPREF_EXPERIMENT_MAX_ITERATIONS=3
+export GAITPREF_EXPERIMENT_TRIAL_STEPS=10
+export GAITPREF_EXPERIMENT_PRESOLVE_NEXT=false   # only the solves each iteration needs
+export GAITPREF_ZENOH_PUBLISH="127.0.0.1:"   # loopback, an ephemeral host port: no clash
+workdir="$(mktemp -d /tmp/gaitpref-smoke.XXXXXX)"
+export GAITPREF_SECRETS_DIR="$workdir/secrets"
+
+dockerd_pid=""
+stack_up=0
+declare -a step_names=() step_results=() step_seconds=()
+killed_task=""
+killed_container=""
+
+log() { printf '%s [smoke] %s\n' "$(date -u +%H:%M:%S)" "$*" >&2; }
+compose() { docker-compose -p "$project" --profile sim --profile tools "$@"; }
+
+# step NAME FUNCTION: run one step, time it, record PASS/FAIL/SKIP (a function returning 3).
+step() {
+  local name="$1" fn="$2" start=$SECONDS rc
+  log "== $name"
+  "$fn"
+  rc=$?
+  step_names+=("$name")
+  step_seconds+=($((SECONDS - start)))
+  case $rc in
+    0) step_results+=(PASS) ;;
+    3) step_results+=(SKIP) ;;
+    *) step_results+=(FAIL); log "step '$name' failed (status $rc)"; return 1 ;;
+  esac
+}
+
+# ---- steps ------------------------------------------------------------------------------------
+ensure_tools() {
+  local missing=()
+  command -v dockerd >/dev/null 2>&1 || missing+=(docker.io)
+  command -v docker-compose >/dev/null 2>&1 || missing+=(docker-compose)
+  command -v debootstrap >/dev/null 2>&1 || missing+=(debootstrap)
+  if [ ${#missing[@]} -gt 0 ]; then
+    log "installing ${missing[*]} with apt-get"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+      --no-install-recommends "${missing[@]}" >/dev/null || return 1
+  fi
+}
+
+ensure_dockerd() {
+  if docker info >/dev/null 2>&1; then
+    log "a Docker engine runs already"
+    return 0
+  fi
+  log "starting dockerd (log: $workdir/dockerd.log)"
+  dockerd --storage-driver=overlay2 >"$workdir/dockerd.log" 2>&1 &
+  dockerd_pid=$!
+  for _ in $(seq 1 60); do
+    docker info >/dev/null 2>&1 && return 0
+    kill -0 "$dockerd_pid" 2>/dev/null || break
+    sleep 1
+  done
+  tail -n 20 "$workdir/dockerd.log" >&2
+  return 1
+}
+
+base_image() {
+  local img
+  for img in "$GAITPREF_BASE_IMAGE" "$GAITPREF_REDIS_BASE_IMAGE"; do
+    if [ "$img" = "$local_base" ]; then
+      bash scripts/docker-base-image.sh "$local_base" || return 1
+    fi
+  done
+}
+
+secrets() {
+  mkdir -p "$GAITPREF_SECRETS_DIR" && chmod 700 "$workdir" || return 1
+  # readable by the containers' users (gaitpref 10001, redis); the folder is root's only
+  (umask 022; od -An -tx1 -N24 /dev/urandom | tr -d ' \n' >"$GAITPREF_SECRETS_DIR/redis_password")
+}
+
+build_images() {
+  # pip inside the build trusts the host's CA bundle (TLS-intercepting proxies)
+  mkdir -p .docker-build
+  if [ -z "${GAITPREF_PIP_CERT:-}" ] && [ -r /etc/ssl/certs/ca-certificates.crt ]; then
+    cp /etc/ssl/certs/ca-certificates.crt .docker-build/ca-certificates.crt || return 1
+    export GAITPREF_PIP_CERT=/tmp/build/ca-certificates.crt
+  fi
+  # one build per image: every gaitpref service shares the router's image
+  compose build redis router >"$workdir/build.log" 2>&1 || { tail -n 40 "$workdir/build.log" >&2; return 1; }
+}
+
+stack_up() {
+  stack_up=1
+  compose up -d --no-build --scale optimizer_worker=2 \
+    redis router optimizer_worker robot_bridge sim_robot learner || return 1
+  compose ps
+}
+
+worker_containers() { compose ps -q optimizer_worker; }
+
+# The first worker that received a solve it has not finished: SIGKILL its container.
+kill_worker_mid_solve() {
+  local deadline=$((SECONDS + 180)) c received done_ids
+  while [ $SECONDS -lt $deadline ]; do
+    for c in $(worker_containers); do
+      received="$(docker logs "$c" 2>&1 | sed -n 's/.*Task [^[]*\[\([0-9a-f-]*\)\] received.*/\1/p')"
+      done_ids="$(docker logs "$c" 2>&1 | sed -n 's/.*Task [^[]*\[\([0-9a-f-]*\)\] \(succeeded\|failed\|raised\).*/\1/p')"
+      for t in $received; do
+        if ! grep -qx "$t" <<<"$done_ids"; then
+          docker kill -s KILL "$c" >/dev/null || return 1
+          killed_task="$t"
+          killed_container="$c"
+          log "SIGKILLed worker container ${c:0:12} while it solved task $t"
+          return 0
+        fi
+      done
+    done
+    sleep 0.5
+  done
+  log "no worker received a solve within 180 s"
+  return 1
+}
+
+# Answer the prompt of iteration $1 with `gaitpref prefer` in a one-off operator container.
+prefer_iteration() {
+  local i="$1" out rc
+  out="$(compose run --rm -T --no-deps operator prefer --experiment "$EXPERIMENT_ID" \
+    --iteration "$i" --winner A --operator smoke --reason "compose smoke" \
+    --connect tcp/router:7447 --wait-s 400 --timeout-s 30 2>&1)"
+  rc=$?
+  printf '%s\n' "$out" | tail -n 5 >&2
+  if [ $rc -eq 0 ]; then
+    return 0
+  fi
+  if [ $rc -eq 2 ] && grep -q "needs no answer" <<<"$out"; then
+    log "iteration $i was told without an operator (fewer than two gaits walked)"
+    return 0
+  fi
+  return 1
+}
+prefer_0() { prefer_iteration 0; }
+prefer_1() { prefer_iteration 1; }
+prefer_2() { prefer_iteration 2; }
+
+experiment_finished() {
+  local c status
+  c="$(compose ps -q learner)"
+  status="$(timeout 300 docker wait "$c")" || { log "the experiment service did not exit"; return 1; }
+  log "experiment service exited with status $status"
+  [ "$status" = 0 ]
+}
+
+check_record() {
+  compose run --rm -T --no-deps operator experiment show --id "$EXPERIMENT_ID" --json \
+    >"$workdir/record.json" 2>"$workdir/record.err" || { cat "$workdir/record.err" >&2; return 1; }
+  python3 - "$workdir/record.json" "$GAITPREF_EXPERIMENT_MAX_ITERATIONS" <<'EOF'
+import json, sys
+text = open(sys.argv[1]).read()
+record = json.loads(text[text.index("{"):])
+want = int(sys.argv[2])
+problems = []
+if record["status"] != "finished":
+    problems.append(f"status {record['status']!r}, not 'finished'")
+told = [it for it in record["iterations"] if it["phase"] == "told"]
+if len(told) != want:
+    problems.append(f"{len(told)} iterations told, not {want}")
+for it in record["iterations"]:
+    for t in it["trials"]:
+        if t["solve_status"] != "solved":
+            problems.append(f"iteration {it['iteration']} slot {t['slot']}: solve "
+                            f"{t['solve_status']} ({t.get('solve_message', '')})")
+for p in problems:
+    print("record:", p, file=sys.stderr)
+print(f"record: {record['status']}, {len(told)} iterations told, "
+      f"{sum(len(it['trials']) for it in record['iterations'])} gaits solved", file=sys.stderr)
+sys.exit(1 if problems else 0)
+EOF
+}
+
+killed_task_redone() {
+  local c
+  for c in $(worker_containers); do
+    [ "$c" = "$killed_container" ] && continue
+    if docker logs "$c" 2>&1 | grep -q "\[$killed_task\] succeeded"; then
+      log "task $killed_task of the killed worker was solved by ${c:0:12}"
+      return 0
+    fi
+  done
+  log "task $killed_task of the killed worker was not solved by another worker"
+  return 1
+}
+
+# TODO(issue 10, item 4: zenoh authentication): open a zenoh client session on the compose
+# network without credentials (e.g. `compose run --rm -T --no-deps operator router --check
+# --connect tcp/router:7447`, with no user/password files) and require that the router refuses
+# it (non-zero exit, "unavailable" on stderr), while the same check with the operator's
+# credentials passes. Until the router authenticates sessions this step is reported as SKIP.
+unauthenticated_client_refused() {
+  log "TODO: zenoh authentication is not configured yet (deploy/zenoh/router.json5)"
+  return 3
+}
+
+# ---- teardown ---------------------------------------------------------------------------------
+teardown() {
+  local rc=$?
+  trap - EXIT INT TERM
+  if [ "$stack_up" = 1 ]; then
+    if [ "$rc" != 0 ] || [ "${#step_results[@]}" = 0 ] || [[ " ${step_results[*]} " == *" FAIL "* ]]; then
+      log "logs of the stack (last 30 lines of each service):"
+      compose logs --no-color --tail 30 >&2 || true
+    fi
+    log "== down -v"
+    compose down -v --remove-orphans -t 10 >/dev/null 2>&1 || log "down -v failed"
+  fi
+  if [ "${GAITPREF_SMOKE_KEEP_IMAGES:-1}" = 0 ]; then
+    docker image rm "gaitpref:$GAITPREF_IMAGE_TAG" "gaitpref-redis:$GAITPREF_IMAGE_TAG" \
+      >/dev/null 2>&1 || true
+  fi
+  rm -f .docker-build/ca-certificates.crt
+  if [ -n "$dockerd_pid" ]; then
+    log "stopping the dockerd this script started (pid $dockerd_pid)"
+    kill -TERM "$dockerd_pid" 2>/dev/null
+    wait "$dockerd_pid" 2>/dev/null
+  fi
+  rm -rf "$workdir"
+  printf '\n%-36s %-6s %s\n' "compose smoke step" result seconds >&2
+  local i
+  for i in "${!step_names[@]}"; do
+    printf '%-36s %-6s %s\n' "${step_names[$i]}" "${step_results[$i]}" "${step_seconds[$i]}" >&2
+  done
+  if [ "$rc" = 0 ]; then log "compose smoke test passed"; else log "compose smoke test FAILED"; fi
+  exit "$rc"
+}
+trap teardown EXIT
+trap 'exit 130' INT TERM
+
+run_all() {
+  step "tools (docker, compose, debootstrap)" ensure_tools &&
+  step "docker engine" ensure_dockerd &&
+  step "base image" base_image &&
+  step "secret files" secrets &&
+  step "build images" build_images &&
+  step "up (2 workers, sim profile)" stack_up &&
+  step "SIGKILL a worker mid-solve" kill_worker_mid_solve &&
+  step "prefer iteration 0 (client container)" prefer_0 &&
+  step "prefer iteration 1 (client container)" prefer_1 &&
+  step "prefer iteration 2 (client container)" prefer_2 &&
+  step "experiment service finished" experiment_finished &&
+  step "record: every gait solved" check_record &&
+  step "killed worker's task solved elsewhere" killed_task_redone &&
+  step "unauthenticated client refused" unauthenticated_client_refused
+}
+run_all
