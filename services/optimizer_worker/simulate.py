@@ -660,6 +660,7 @@ def poincare_eigenvalues(
     central: bool = True,
     nominal_step_time_s: float | None = None,
     integrator: IntegratorOptions | None = None,
+    p_star: FloatArray | None = None,
 ) -> PoincareResult:
     """Eigenvalues of the numerically linearized Poincare map at a post-impact state.
 
@@ -675,6 +676,7 @@ def poincare_eigenvalues(
         central: central differences (error O(step^2)); False: forward (O(step), half the cost).
         nominal_step_time_s: expected step time [s].
         integrator: tolerances (keep ``rtol`` well below ``step``).
+        p_star: ``P(z*)`` if already computed with the same integrator (saves one step).
     """
     integ = integrator or IntegratorOptions(rtol=1e-10, atol=1e-10)
     z_star = pinned_coordinates(np.asarray(x_star, dtype=float))
@@ -684,7 +686,7 @@ def poincare_eigenvalues(
     def pmap(z: FloatArray) -> FloatArray:
         return return_map(controller, z, nominal_step_time_s=nominal_step_time_s, integrator=integ)
 
-    p_star = pmap(z_star)
+    p_star = pmap(z_star) if p_star is None else np.asarray(p_star, dtype=float)
     for i in range(n):
         dz = np.zeros(n)
         dz[i] = step

@@ -495,7 +495,9 @@ def gait_stability(result: GaitResult, params: AmberParams, *, epsilon: float) -
 
     The one-step return map of the closed-loop hybrid system (exact input-output linearization
     with gain ``epsilon`` [1/s], touchdown event, impact map; :mod:`.simulate`) is linearized
-    by forward differences at the optimizer's post-impact state ``x0``; ``stable`` is
+    by forward differences at the simulated closed loop's fixed point, reached from the
+    optimizer's post-impact state ``x0`` (:func:`.verify.stability_of`, the one Poincare estimate;
+    ``x0`` of a solved gait is already there, so no extra step); ``stable`` is
     ``max |lambda| < 1``. Costs about one second (eleven simulated steps).
     """
     from services.optimizer_worker import simulate as sim
@@ -507,7 +509,7 @@ def gait_stability(result: GaitResult, params: AmberParams, *, epsilon: float) -
         epsilon=epsilon,
     )
     try:
-        st = stability_of(ctrl, result.x0, nominal_step_time_s=result.step_time_s, central=False)
+        st = stability_of(ctrl, result.x0, nominal_step_time_s=result.step_time_s)
     except (InputError, np.linalg.LinAlgError) as exc:  # a perturbed step fell
         return Stability(
             eigenvalues_abs=[], max_abs_eigenvalue=None, stable=False,

@@ -16,8 +16,19 @@ CasADi expressions:
 (b) :func:`simulate_gait` integrates the closed-loop hybrid system (:mod:`simulate`) from ``x0``
     for ``n_steps`` steps and compares the post-impact states with ``x0`` and the achieved step
     time, velocity and step length with the optimizer's.
-(c) The eigenvalues of the numerically linearized Poincare map at the last post-impact state
-    (near the closed-loop fixed point) give a :class:`shared.schemas.gait.Stability`.
+(c) :func:`stability_of`, the one Poincare estimate of the project (the solver reports it for
+    every solved gait): the eigenvalues of the one-step return map linearized by forward
+    differences at the fixed point of the *simulated* closed loop, reached by iterating the map
+    from the given post-impact state until ``|P(z) - z|_inf <= FIXED_POINT_TOLERANCE`` (at most
+    ``MAX_SETTLE_STEPS`` steps), give a :class:`shared.schemas.gait.Stability`.
+
+    Why this one: eigenvalues of a Poincare map are defined at its fixed point. An optimizer gait
+    already starts there (its x0 returns to within 5e-4 on the paper's a*: no extra step), but a
+    released gait from a coarse 13-node mesh returns 0.01-0.3 away from its x0, where the
+    linearization would describe another orbit; iterating the (contracting) map puts both at the
+    fixed point. Forward differences (11 simulated steps) rather than central (21): on the a* the
+    leading eigenvalue differs by 2e-5 between forward at x0, forward and central at the settled
+    point (0.83318 / 0.83320 / 0.83320), far below any stability margin we judge, at half the cost.
 
 Return error tolerance: a solution that satisfies its constraints to 1e-6 differs from the true
 periodic orbit of the continuous system only by the collocation error, which is far below the
@@ -402,16 +413,48 @@ def simulate_gait(
     return report, walk
 
 
+#: Iterate the return map until ``|P(z) - z|_inf`` is below this [rad, rad/s] (module docstring).
+FIXED_POINT_TOLERANCE = 1e-3
+MAX_SETTLE_STEPS = 10
+#: Tolerances of the return map (``rtol`` well below the finite-difference step).
+POINCARE_INTEGRATOR = sim.IntegratorOptions(rtol=1e-10, atol=1e-10)
+
+
 def stability_of(
     controller: sim.BezierController,
-    x_star: npt.ArrayLike,
+    x_start: npt.ArrayLike,
     *,
     nominal_step_time_s: float | None = None,
-    central: bool = True,
 ) -> Stability:
-    """Poincare-map eigenvalues at a post-impact state as a :class:`Stability` schema."""
+    """The Poincare stability of a gait (the one estimate; see (c) in the module docstring).
+
+    Args:
+        controller: the closed-loop controller of the gait.
+        x_start: ``(nx,)`` a post-impact state of the gait (its ``x0``, or a later one).
+        nominal_step_time_s: the gait's step time [s] (for the slow-step fall criterion).
+
+    Raises:
+        InputError: if a step of the return map falls.
+    """
+    step = sim.pinned_coordinates(np.asarray(x_start, dtype=float))
+
+    def pmap(z: FloatArray) -> FloatArray:
+        return sim.return_map(
+            controller, z, nominal_step_time_s=nominal_step_time_s, integrator=POINCARE_INTEGRATOR
+        )
+
+    z, p_z = step, pmap(step)
+    for _ in range(MAX_SETTLE_STEPS):
+        if float(np.max(np.abs(p_z - z))) <= FIXED_POINT_TOLERANCE:
+            break
+        z, p_z = p_z, pmap(p_z)
     pc = sim.poincare_eigenvalues(
-        controller, x_star, nominal_step_time_s=nominal_step_time_s, central=central
+        controller,
+        controller.biped.complete_state(z),
+        central=False,
+        nominal_step_time_s=nominal_step_time_s,
+        integrator=POINCARE_INTEGRATOR,
+        p_star=p_z,
     )
     return Stability(
         eigenvalues_abs=[float(abs(e)) for e in pc.eigenvalues],
@@ -430,7 +473,6 @@ def verify_gait(
     sim_tolerance: float = 0.02,
     return_tolerance: float = 0.05,
     poincare: bool = True,
-    central_differences: bool = True,
 ) -> GaitVerification:
     """Verify a gait: constraints (if a trajectory is given), forward simulation, stability.
 
@@ -442,8 +484,8 @@ def verify_gait(
         violation_tolerance: largest acceptable constraint violation (own units).
         sim_tolerance: largest acceptable relative error of step time, velocity, step length.
         return_tolerance: largest acceptable post-impact return error (see module docstring).
-        poincare: compute the Poincare eigenvalues (21 extra simulated steps, 11 if forward).
-        central_differences: central (True) or forward finite differences for the Poincare map.
+        poincare: compute the Poincare stability (:func:`stability_of`, from the last
+            simulated post-impact state: 11 extra simulated steps).
 
     Returns:
         The :class:`GaitVerification` report.
@@ -470,9 +512,7 @@ def verify_gait(
     stability = None
     last = walk.steps[-1].x_plus if walk.steps else None
     if poincare and not walk.fell and last is not None:
-        stability = stability_of(
-            ctrl, last, nominal_step_time_s=result.step_time_s, central=central_differences
-        )
+        stability = stability_of(ctrl, last, nominal_step_time_s=result.step_time_s)
     constraints_ok = constraints is None or constraints.max_violation <= violation_tolerance
     simulation_ok = (
         not report.fell

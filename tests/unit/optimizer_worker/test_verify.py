@@ -218,7 +218,7 @@ def test_essential_bounds_use_delta(sampled: GaitResult, params: AmberParams) ->
 
 
 def test_released_a_star_verifies_in_simulation(released: GaitResult, params: AmberParams) -> None:
-    rep = verify.verify_gait(released, params, n_steps=10, central_differences=False)
+    rep = verify.verify_gait(released, params, n_steps=10)
     assert rep.constraints is None and rep.constraints_ok
     s = rep.simulation
     assert not s.fell and s.n_completed == 10
