@@ -46,7 +46,7 @@ x-redis-env: &redis-env
   GAITPREF_REDIS_PASSWORD_FILE: /run/secrets/redis_password
   GAITPREF_BROKER_URL: redis://redis:6379/0
   GAITPREF_CACHE_URL: redis://redis:6379/1
-  GAITPREF_EXPERIMENT_REDIS_URL: redis://redis:6379/2
+  GAITPREF_EXPERIMENT_REDIS__URL: redis://redis:6379/2
 
 services:
   redis:
