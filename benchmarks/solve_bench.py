@@ -30,6 +30,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -87,32 +88,152 @@ def _paper_figures() -> None:
         )
 
 
+def _drift(result: GaitResult, params: AmberParams, n_steps: int, epsilon: float) -> float:
+    """Worst relative error of step time / velocity / step length over ``n_steps`` simulated
+    steps (``verify.simulate_gait``); inf if the walk fell."""
+    from services.optimizer_worker.verify import simulate_gait
+
+    report, _ = simulate_gait(result, params, n_steps=n_steps, epsilon=epsilon)
+    if report.fell or report.n_completed < n_steps:
+        return float("inf")
+    return max(
+        report.step_time_rel_error_max,
+        report.velocity_rel_error_max,
+        report.step_length_rel_error_max,
+    )
+
+
+def _impact_ratio(r: GaitResult) -> float:
+    fx, fz = r.trajectory.impact_impulse_ns if r.trajectory is not None else (0.0, 1.0)
+    return abs(fx) / max(fz, 1e-12)
+
+
+def _record(r: GaitResult) -> dict[str, object]:
+    return {
+        "action": r.action,
+        "success": r.success,
+        "status": r.status,
+        "mcot": r.mcot,
+        "wall_time_s": r.wall_time_s,
+        "iterations": r.iterations,
+        "step_time_s": r.step_time_s,
+        "n_points": len(r.trajectory.t_s) if r.trajectory is not None else 0,
+        "max_friction_ratio": r.max_friction_ratio,
+        "impact_friction_ratio": _impact_ratio(r),
+    }
+
+
 def _run_sample(
-    solver: GaitSolver, actions: np.ndarray, space: ActionSpace
-) -> tuple[list[GaitResult], list[GaitResult]]:
-    cold: list[GaitResult] = []
-    warm: list[GaitResult] = []
-    solved: list[GaitResult] = []
+    solvers: dict[str, GaitSolver],
+    actions: np.ndarray,
+    space: ActionSpace,
+    *,
+    drift_steps: int = 0,
+    partial: Path | None = None,
+) -> tuple[dict[str, tuple[list[GaitResult], list[GaitResult]]], dict[str, list[float | None]]]:
+    """Cold and warm solves of every action by every solver, interleaved action by action
+    (so that a change of the machine's load affects every solver alike).
+
+    With ``drift_steps`` every cold success is forward-simulated and its drift printed on its
+    line; with ``partial`` the records so far are rewritten to that JSON file after each action
+    (a long run on a loaded machine can be read before it ends)."""
+    lines: dict[str, list[dict[str, object]]] = {k: [] for k in solvers}
+    drifts: dict[str, list[float | None]] = {k: [] for k in solvers}
+    out: dict[str, tuple[list[GaitResult], list[GaitResult]]] = {k: ([], []) for k in solvers}
+    solved: dict[str, list[GaitResult]] = {k: [] for k in solvers}
     for i, a in enumerate(actions):
-        rc = solver.solve(a)
-        cold.append(rc)
-        rw = None
-        if solved:
-            rw = solver.solve(a, warm_start=_nearest(a, solved, space).warm_start)
-            warm.append(rw)
-        best = [r for r in (rc, rw) if r is not None and r.success]
-        if best:
-            solved.append(min(best, key=lambda r: r.mcot))
-        wtxt = "warm (first action)"
-        if rw is not None:
-            status = "ok" if rw.success else "FAIL"
-            wtxt = f"warm {rw.wall_time_s:5.2f}s/{rw.iterations:3d}it {status}"
+        for label, solver in solvers.items():
+            cold, warm = out[label]
+            rc = solver.solve(a)
+            cold.append(rc)
+            rw = None
+            if solved[label]:
+                rw = solver.solve(a, warm_start=_nearest(a, solved[label], space).warm_start)
+                warm.append(rw)
+            best = [r for r in (rc, rw) if r is not None and r.success]
+            if best:
+                solved[label].append(min(best, key=lambda r: r.mcot))
+            wtxt = "warm (first action)"
+            if rw is not None:
+                status = "ok" if rw.success else "FAIL"
+                wtxt = f"warm {rw.wall_time_s:5.2f}s/{rw.iterations:3d}it {status}"
+            drift = (
+                _drift(rc, solver.params, drift_steps, solver.options.epsilon)
+                if drift_steps > 0 and rc.success else None
+            )
+            tag = f" {label:8s}" if len(solvers) > 1 else ""
+            dtxt = f"  drift {100 * drift:.2f} %" if drift is not None else ""
+            print(
+                f"[{i + 1:3d}/{len(actions)}]{tag} {np.round(a, 3)}  cold {rc.wall_time_s:5.2f}s/"
+                f"{rc.iterations:3d}it {'ok' if rc.success else 'FAIL'}  {wtxt}  "
+                f"mcot {rc.mcot:.4f}  T {rc.step_time_s:.3f} s  "
+                f"K {len(rc.trajectory.t_s) if rc.trajectory is not None else 0}{dtxt}",
+                flush=True,
+            )
+            drifts[label].append(drift)
+            lines[label].append({
+                "cold": _record(rc) | {"drift": drift},
+                "warm": _record(rw) if rw is not None else None,
+            })
+        if partial is not None:
+            partial.write_text(json.dumps(lines, indent=1))
+    return out, drifts
+
+
+def _drifts(
+    cold: list[GaitResult], drifts: list[float | None], n_steps: int, label: str
+) -> None:
+    if n_steps <= 0:
+        return
+    ok = [d for d in drifts if d is not None]
+    print(
+        f"{label}: forward-simulation drift over {n_steps} steps (cold successes): "
+        f"{_stats(ok)}; > 1 %: {sum(d > 0.01 for d in ok)}/{len(ok)}"
+    )
+    for i, d in enumerate(drifts):
+        if d is not None and d > 0.01:
+            tr = cold[i].trajectory
+            print(f"   drift {100 * d:.2f} % at {np.round(cold[i].action, 3)} "
+                  f"(T {cold[i].step_time_s:.3f} s, K {len(tr.t_s) if tr is not None else 0})")
+
+
+def _compare(
+    before: tuple[list[GaitResult], list[GaitResult]],
+    after: tuple[list[GaitResult], list[GaitResult]],
+) -> None:
+    """Side-by-side figures of the baseline (before) and current (after) options."""
+    print("\n== before (baseline options) vs after ==")
+    for kind, b, a in (("cold", before[0], after[0]), ("warm", before[1], after[1])):
+        for name, rs in (("before", b), ("after", a)):
+            wall = [r.wall_time_s for r in rs]
+            its = [float(r.iterations) for r in rs]
+            print(
+                f"{kind} {name:6s}: success {sum(r.success for r in rs)}/{len(rs)}  "
+                f"wall median {np.median(wall):.3f} p95 {np.percentile(wall, 95):.3f} s  "
+                f"iterations median {np.median(its):.0f} p95 {np.percentile(its, 95):.0f}"
+            )
+        ratio = np.median([r.wall_time_s for r in a]) / np.median([r.wall_time_s for r in b])
+        print(f"{kind} wall-time median ratio after/before: {ratio:.2f}")
+    rel = [
+        ra.mcot / rb.mcot - 1.0
+        for rb, ra in zip(before[0], after[0], strict=True)
+        if rb.success and ra.success
+    ]
+    if rel:
         print(
-            f"[{i + 1:3d}/{len(actions)}] {np.round(a, 3)}  cold {rc.wall_time_s:5.2f}s/"
-            f"{rc.iterations:3d}it {'ok' if rc.success else 'FAIL'}  {wtxt}  mcot {rc.mcot:.4f}",
-            flush=True,
+            f"MCOT after/before - 1 (cold, both successful, n={len(rel)}): median "
+            f"{100 * np.median(rel):+.2f} %, max {100 * max(rel):+.2f} %, "
+            f"min {100 * min(rel):+.2f} %"
         )
-    return cold, warm
+    for name, rs in (("before", before[0]), ("after", after[0])):
+        ok = [r for r in rs if r.success]
+        imp = [_impact_ratio(r) for r in ok]
+        st = [r.max_friction_ratio for r in ok]
+        if ok:
+            print(
+                f"friction use {name:6s} (cold successes): impact |Fx|/Fz max {max(imp):.4f} "
+                f"median {np.median(imp):.4f}; stance max |fx|/fz max {max(st):.4f}"
+            )
 
 
 def _report(label: str, results: list[GaitResult]) -> None:
@@ -193,6 +314,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--nodes", type=int, default=None, help="override SolverOptions.n_nodes")
     parser.add_argument("--skip-paper", action="store_true", help="skip the paper-action solves")
+    parser.add_argument("--drift-steps", type=int, default=30,
+                        help="forward-simulate every cold success this many steps (0: skip)")
+    parser.add_argument("--json-out", type=Path, default=None,
+                        help="write the per-action records (cold, warm, drift) to this file")
+    parser.add_argument(
+        "--baseline", action="store_true",
+        help="also solve every action with the options before issue 9 (mu_design = mu, no "
+        "clearance profile, one mesh), interleaved, and print before/after side by side",
+    )
     args = parser.parse_args(argv)
     n, n_ref = (12, 3) if args.quick else (args.n, args.n_reference)
 
@@ -203,16 +333,43 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     solver = GaitSolver(params, options)
     build = time.perf_counter() - t0
-    print(f"NLP build: {build:.2f} s (n_x={solver.n_x}, n_g={solver.nlp.lbg.size})")
+    print(f"NLP build: {build:.2f} s (n_x={solver.n_x}, n_g={solver.nlp.lbg.size}"
+          + (f"; fine mesh n_x={solver.fine.n_x}" if solver.fine is not None else "") + ")")
+    solvers = {"after": solver}
+    if args.baseline:
+        old = options.model_copy(update={
+            "mu_design": params.friction_coefficient, "swing_clearance_m": 0.0,
+            "fine_n_nodes": None,
+        })
+        t0 = time.perf_counter()
+        solvers = {"before": GaitSolver(params, old), "after": solver}
+        print(f"baseline NLP build: {time.perf_counter() - t0:.2f} s; options {old.model_dump()}")
 
     rng = np.random.default_rng(args.seed)
     grid = space.grid()
     actions = grid[rng.choice(len(grid), size=n, replace=False)]
     print(f"\n== {n} seeded grid actions (seed {args.seed}) ==")
-    cold, warm = _run_sample(solver, actions, space)
+    partial = args.json_out.with_suffix(".partial.json") if args.json_out is not None else None
+    runs, drift_runs = _run_sample(
+        solvers, actions, space, drift_steps=args.drift_steps, partial=partial
+    )
+    cold, warm = runs["after"]
     print()
-    _report("cold", cold)
-    _report("warm", warm)
+    records: dict[str, object] = {}
+    for label, (c, w) in runs.items():
+        _report(f"{label} cold", c)
+        _report(f"{label} warm", w)
+        drifts = drift_runs[label]
+        _drifts(c, drifts, args.drift_steps, label)
+        records[label] = {
+            "options": solvers[label].options.model_dump(mode="json"),
+            "cold": [_record(r) | {"drift": d} for r, d in zip(c, drifts, strict=True)],
+            "warm": [_record(r) for r in w],
+        }
+    if "before" in runs:
+        _compare(runs["before"], runs["after"])
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(records, indent=1))
 
     print(f"\n== MCOT gap vs long tight reference solves ({n_ref} actions) ==")
     gaps = _mcot_gap(solver, cold, n_ref, options)

@@ -22,13 +22,18 @@ paper's a* (T = 0.745 s): N = 7: 10 %, 9: 0.75 %, 10: 0.5 %, 11: 0.35 %, 13: 0.1
 trapezoidal N = 15: 7.5 %, 25: 7.9 %. Slow steps are the hard case: the slowest grid corner
 (v = 0.30 m/s, L = 0.40 m, T = 1.37 s) gives 19 % at N = 10, 5.6 % at 13, 3.8 % at 14, 2.7 % at
 15 and 1.9 % at 16; T = 1.17 s gives 7.7 % at 10 and 1.8 % at 13; the fastest (T = 0.35 s)
-0.05 % at 10. Hence Hermite-Simpson with N = 16 (``SolverOptions.n_nodes``, K = 31 points).
+0.05 % at 10. Hence Hermite-Simpson with N = 16 (``SolverOptions.n_nodes``, K = 31 points)
+for ordinary steps, and a second, finer mesh (``SolverOptions.fine_n_nodes`` = 24, K = 47) for
+slow ones: :class:`services.optimizer_worker.solver.GaitSolver` builds both once and solves on
+the fine one when the mesh interval ``h = T / (N - 1)`` of the coarse one would exceed
+``SolverOptions.max_mesh_interval_s`` (see the solver's module docstring for the measured
+drift).
 
 Constraints (what an independent verifier recomputes from :class:`GaitTrajectory`)
 ---------------------------------------------------------------------------------
 Below ``c`` is :meth:`AmberParams.phase_coefficients`, ``dth = theta_minus - theta_plus``,
 ``tau_k = (c q_k - theta_plus) / dth``, ``b`` the Bezier polynomial
-(:mod:`services.optimizer_worker.bezier`), ``J_R, J_L`` the right/left toe Jacobians (x, z
+(:mod:`shared.bezier`), ``J_R, J_L`` the right/left toe Jacobians (x, z
 rows), ``p_R, p_L`` the toe positions, ``S`` the leg relabeling, ``mu`` the friction
 coefficient, ``eps`` = ``SolverOptions.epsilon``. Equalities hold to the solver's tolerance.
 
@@ -41,9 +46,25 @@ coefficient, ``eps`` = ``SolverOptions.epsilon``. Equalities hold to the solver'
    ``y = q_act - b(tau)``, ``yd = v_act - b'(tau) tau_dot``,
    ``ydd = a_act - b''(tau) tau_dot^2 - b'(tau) tau_ddot``, ``tau_dot = c v / dth``,
    ``tau_ddot = c a / dth``, ``q_act = q[3:7]``.
-5. Stance contact, every point: ``f_z >= min_normal_force_n``; ``|f_x| <= mu f_z``.
+5. Stance contact, every point (mesh points and midpoints): ``f_z >= min_normal_force_n`` (a
+   normal-force margin: the toe stays loaded); ``|f_x| <= mu_design f_z`` (a friction margin,
+   :func:`friction_cone_function`). ``mu_design`` (``SolverOptions.mu_design``, default
+   ``0.8 mu``, never above ``mu``) is the *design* friction coefficient: the gait keeps a
+   tangential-force reserve of ``(mu - mu_design) f_z`` so that a slightly early touchdown or
+   a joint error does not slip. Without it the optimum sits on the physical cone (the impact
+   impulse of [0.6, 0.6, 0.13, -0.2, 0.3] used ``|F_x| / F_z = 0.59997`` of ``mu = 0.6``; a
+   touchdown 1 ms early then slips).
 6. Phase rate, every point: ``c v >= 0.01`` [m/s] (tau increases along the step).
-7. Swing (left) toe height, interior points ``0 < k < K-1``: ``p_L,z(q_k) >= 0``.
+7. Swing (left) toe height, interior points ``0 < k < K-1`` (mesh points and midpoints):
+   ``p_L,z(q_k) >= c_s 4 tau_k (1 - tau_k)`` with ``c_s = min(swing_clearance_m, a_2 -
+   delta_2)`` (:func:`swing_clearance_function`): a clearance profile that is zero at lift-off
+   and touchdown and ``c_s`` at mid-swing. ``swing_clearance_m`` (``SolverOptions``, 1-2 cm)
+   is capped by the clearance target so the profile never exceeds the essential clearance
+   constraint 12 (the profile peaks at ``tau = 0.5``, so it is ``<= a_2 - delta_2`` at every
+   ``tau``, in particular at ``tau_c``). ``swing_clearance_m = 0`` gives the bare
+   ``p_L,z >= 0``, which let a slow gait rest its toe on the ground at two interior points and
+   dip 0.36 mm below between them. The profile is checked densely on the final Bezier gait by
+   :func:`services.optimizer_worker.certify_checks.dense_swing_clearance`.
 8. First point: ``p_R(q_0) = 0`` (stance toe at the origin), ``y_0 = 0``, ``yd_0 = 0``,
    ``theta_plus = c q_0``; the new swing toe lifts off: ``J_L,z(q_0) v_0 >= 0``.
 9. Last point (pre-impact ``x^- = x_{K-1}``): ``theta_minus = c q_{K-1}``; ``dth >= 0.05`` m;
@@ -54,7 +75,8 @@ coefficient, ``eps`` = ``SolverOptions.epsilon``. Equalities hold to the solver'
    ``p_L,z(q_{K-1}) = 0`` follows from 8 and 11, ``J_R v_0 = 0`` from 10 and 11.
 10. Impact (plastic, left toe): ``D(q^-)(v^+ - v^-) - J_L(q^-)^T F = 0``, ``J_L(q^-) v^+ = 0``
     with ``v^+ = S v_0`` (so ``v_0 = S v^+``: the relabeled post-impact velocity); impulse
-    ``F_z >= 0``, ``|F_x| <= mu F_z``.
+    ``F_z >= 0``, ``|F_x| <= mu_design F_z`` (the friction margin of 5 on the impulse, the
+    same :func:`friction_cone_function`).
 11. Periodicity (HZD): ``q_0[i] = (S q_{K-1})[i]`` for every ``i`` except base x (6).
 12. Essential constraints (parameters ``a``, ``delta``; project order):
     velocity ``(q_{K-1,x} - q_{0,x}) / T`` in ``a_0 +- delta_0`` (the base, i.e. the top of the
@@ -94,8 +116,9 @@ import casadi as ca
 import numpy as np
 import numpy.typing as npt
 
-from shared import bezier
 from services.optimizer_worker.dynamics import AmberDynamics, build_dynamics
+from shared import bezier
+from shared.errors import InputError
 from shared.robot_model import NQ, NU, NV, AmberParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -120,6 +143,11 @@ class NlpStructure:
     min_normal_force_n: float
     #: Smoothing ``s`` of the MCOT's absolute value [W] (see the module docstring).
     smooth_abs_w: float = SMOOTH_ABS_W
+    #: Design friction coefficient of constraints 5 and 10 [-]; None: the model's ``mu``
+    #: (no friction margin; :class:`SolverOptions` defaults to ``0.8 mu``).
+    mu_design: float | None = None
+    #: Peak ``c`` of the swing-toe clearance profile of constraint 7 [m]; 0: ``p_L,z >= 0``.
+    swing_clearance_m: float = 0.0
 
     @property
     def n_points(self) -> int:
@@ -270,6 +298,46 @@ def virtual_constraint_function(params: AmberParams, *, epsilon: float) -> ca.Fu
     )
 
 
+def friction_cone_function(mu_design: float) -> ca.Function:
+    """``friction_cone(force) -> cone``: the two faces of the design friction cone.
+
+    ``force`` ``(2,)`` = ``[f_x, f_z]`` [N] (a contact force) or [N s] (an impulse);
+    ``cone`` ``(2,)`` = ``[f_x - mu_design f_z, -f_x - mu_design f_z]``, both ``<= 0`` inside
+    the cone ``|f_x| <= mu_design f_z`` (same unit as ``force``).
+    """
+    force = ca.SX.sym("force", 2)
+    cone = ca.vertcat(force[0] - mu_design * force[1], -force[0] - mu_design * force[1])
+    return ca.Function("friction_cone", [force], [cone], ["force"], ["cone"])
+
+
+def clearance_profile(tau: Any, peak_m: Any) -> Any:
+    """Lower bound of the swing-toe height at phase ``tau``: ``peak_m 4 tau (1 - tau)`` [m].
+
+    Zero at lift-off (``tau = 0``) and touchdown (``tau = 1``), ``peak_m`` at ``tau = 0.5``.
+    Works on numpy and CasADi inputs.
+    """
+    return peak_m * 4.0 * tau * (1.0 - tau)
+
+
+def swing_clearance_function(dyn: AmberDynamics) -> ca.Function:
+    """``swing_clearance(q, tau, peak) -> height, margin`` of constraint 7.
+
+    ``q`` ``(7,)`` [m, rad]; ``tau`` phase [-]; ``peak`` the profile's peak ``c_s`` [m];
+    ``height`` = ``p_L,z(q)`` the swing-toe height above the ground [m]; ``margin`` =
+    ``height - clearance_profile(tau, peak)`` [m], ``>= 0`` when the profile holds.
+    """
+    q = ca.SX.sym("q", NQ)
+    tau = ca.SX.sym("tau")
+    peak = ca.SX.sym("peak")
+    p_L, _ = dyn.toe_pos(q)
+    height = p_L[1]
+    margin = height - clearance_profile(tau, peak)
+    return ca.Function(
+        "swing_clearance", [q, tau, peak], [height, margin], ["q", "tau", "peak"],
+        ["height", "margin"],
+    )
+
+
 def manifold_configuration(
     params: AmberParams, alpha: Any, theta_plus: Any, theta_minus: Any, tau: Any
 ) -> Any:
@@ -306,6 +374,14 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     lay = Layout(n_points=K)
     c = ca.DM(params.phase_coefficients())
     mu = params.friction_coefficient
+    mu_design = mu if structure.mu_design is None else structure.mu_design
+    if not 0.0 <= mu_design <= mu:
+        raise InputError(
+            "structure.mu_design", f"{mu_design:g} is outside [0, mu = {mu:g}]",
+            "use a design friction coefficient at most the model's mu",
+        )
+    cone = friction_cone_function(mu_design)
+    swing = swing_clearance_function(dyn)
     S = ca.DM(dyn.S)
     B = ca.DM(dyn.B)
     vc = virtual_constraint_function(params, epsilon=structure.epsilon)
@@ -321,6 +397,8 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     F = x[lay.impulse]
     pts = [{n: x[s] for n, s in lay.point(k).items()} for k in range(K)]
     h = T / (N - 1)
+    # peak of the swing clearance profile, capped by the clearance target (constraint 7)
+    clearance_peak = ca.fmax(0.0, ca.fmin(structure.swing_clearance_m, action[2] - delta[2]))
 
     # ---- objective: MCOT ------------------------------------------------------------------
     if hs:
@@ -389,15 +467,14 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     # ---- path constraints -----------------------------------------------------------------
     for k in range(K):
         q, v, a, lam = (pts[k][n] for n in ("q", "v", "a", "lam"))
-        closed = vc(q, v, a, alpha, th_p, th_m)[3]
-        cons.add(f"virtual_closed_loop[{k}]", closed, 0.0, 0.0)
+        vc_k = vc(q, v, a, alpha, th_p, th_m)
+        cons.add(f"virtual_closed_loop[{k}]", vc_k[3], 0.0, 0.0)
         cons.add(f"normal_force[{k}]", lam[1], structure.min_normal_force_n, ca.inf)
-        cons.add(f"friction[{k}]", ca.vertcat(lam[0] - mu * lam[1], -lam[0] - mu * lam[1]),
-                 -ca.inf, 0.0)
+        cons.add(f"friction[{k}]", cone(lam), -ca.inf, 0.0)
         cons.add(f"phase_rate[{k}]", ca.dot(c, v), MIN_PHASE_RATE_MPS, ca.inf)
         if 0 < k < K - 1:
-            p_L, _ = dyn.toe_pos(q)
-            cons.add(f"swing_height[{k}]", p_L[1], 0.0, ca.inf)
+            margin = swing(q, vc_k[4], clearance_peak)[1]
+            cons.add(f"swing_height[{k}]", margin, 0.0, ca.inf)
 
     # ---- boundary and impact --------------------------------------------------------------
     q0, v0 = pts[0]["q"], pts[0]["v"]
@@ -419,7 +496,7 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     cons.add("stance_position_T", p_RT, 0.0, 0.0)
     cons.add("impact", dyn.impact_residual(qT, vT, S @ v0, F), 0.0, 0.0)
     cons.add("impulse_normal", F[1], 0.0, ca.inf)
-    cons.add("impulse_friction", ca.vertcat(F[0] - mu * F[1], -F[0] - mu * F[1]), -ca.inf, 0.0)
+    cons.add("impulse_friction", cone(F), -ca.inf, 0.0)
     cons.add("periodicity", (q0 - S @ qT)[1:], 0.0, 0.0)
 
     # essential constraints: value - (a - delta) >= 0 and value - (a + delta) <= 0

@@ -29,6 +29,19 @@ with the default AMF). Warm starts use the previous duals with ``mu_init=1e-2`` 
 of 1e-3: over 13 neighbour pairs 3-6 grid steps apart, median 63 iterations and no failure,
 against 73 with ``mu_init=1e-4`` (one failure) and 81 for a primal-only start.
 
+Meshes: a step of time ``T`` on ``N`` nodes has the mesh interval ``h = T / (N - 1)``; slow steps
+on the 16-node mesh are under-resolved (a held-out gait with T = 1.37 s, h = 92 ms, walks 2.5 %
+faster than optimized after 30 forward-simulated steps; 24 nodes: 0.18 %). The solver
+therefore builds two meshes once (``SolverOptions.n_nodes`` = 16 and ``fine_n_nodes`` = 24,
+sharing the 10-node coarse start) and picks one per action from the predicted step time
+``step_length / velocity`` (both are actions): the fine mesh when ``T / (n_nodes - 1)`` would
+exceed ``max_mesh_interval_s``. A solution on the 16-node mesh whose actual ``T`` exceeds the
+threshold after all is re-solved on the fine mesh from its resampled iterate. A warm start
+from either mesh is accepted (resampled, primal only, when it is from the other one).
+
+Friction and clearance margins (``SolverOptions.mu_design``, default ``0.8 mu``, and
+``swing_clearance_m``) are structural constants of the NLP; ``mu_design > mu`` is refused.
+
 The same action with the same warm start gives the same result (IPOPT and MUMPS are
 deterministic on one thread).
 """
@@ -65,6 +78,28 @@ OBJECTIVE_SCALING = 10.0
 WARM_MAX_ITER = 150
 #: Mesh of the coarse solve a cold solve starts from (see ``GaitSolver._cold_solve``).
 COARSE_NODES = 10
+#: ``SolverOptions.mu_design = None`` means this fraction of the model's ``mu``.
+DEFAULT_MU_DESIGN_FRACTION = 0.8
+
+
+def design_friction_coefficient(params: AmberParams, options: SolverOptions) -> float:
+    """The NLP's design friction coefficient ``mu_design`` [-] (default ``0.8 mu``).
+
+    Raises:
+        InputError: ``options.mu_design`` exceeds the model's friction coefficient.
+    """
+    mu = params.friction_coefficient
+    if options.mu_design is None:
+        return DEFAULT_MU_DESIGN_FRACTION * mu
+    if options.mu_design > mu:
+        raise InputError(
+            "options.mu_design",
+            f"{options.mu_design:g} is above the model's friction coefficient mu = {mu:g} "
+            "(a gait designed on it would slip)",
+            f"use a design coefficient at most mu, e.g. the default None "
+            f"({DEFAULT_MU_DESIGN_FRACTION:g} mu = {DEFAULT_MU_DESIGN_FRACTION * mu:g})",
+        )
+    return float(options.mu_design)
 
 
 class _IterationForwarder(ca.Callback):
@@ -127,6 +162,9 @@ class GaitSolver:
             the exact MCOT but much slower to solve; benchmarks use it for reference solves).
         coarse_nodes: mesh of the coarse solve that starts a cold solve (None: start the
             fine mesh from the seed directly); unused when ``options.n_nodes`` is not larger.
+
+    Raises:
+        InputError: ``options.mu_design`` is above the model's friction coefficient.
     """
 
     def __init__(
@@ -147,12 +185,15 @@ class GaitSolver:
         )
         self.seeds = list(seeds) if seeds else [col.PAPER_ASTAR_SEED]
         o = self.options
+        self.mu_design = design_friction_coefficient(self.params, o)
         self.structure = col.NlpStructure(
             n_nodes=o.n_nodes,
             scheme=o.scheme,
             epsilon=o.epsilon,
             min_normal_force_n=o.min_normal_force_n,
             smooth_abs_w=smooth_abs_w,
+            mu_design=self.mu_design,
+            swing_clearance_m=o.swing_clearance_m,
         )
         self.nlp = col.build_nlp(self.params, self.structure)
         nlp = self.nlp
@@ -189,13 +230,25 @@ class GaitSolver:
         if coarse_nodes is not None and coarse_nodes < o.n_nodes:
             self._coarse = GaitSolver(
                 self.params,
-                o.model_copy(update={"n_nodes": coarse_nodes}),
+                o.model_copy(update={"n_nodes": coarse_nodes, "fine_n_nodes": None}),
                 seeds=self.seeds,
                 action_space=self.action_space,
                 smooth_abs_w=smooth_abs_w,
                 coarse_nodes=None,
             )
         self._warm = ca.nlpsol("gait_warm", "ipopt", problem, warm)
+        #: The finer mesh for slow steps (shares this solver's coarse start), or None.
+        self.fine: GaitSolver | None = None
+        if o.fine_n_nodes is not None and o.fine_n_nodes > o.n_nodes:
+            self.fine = GaitSolver(
+                self.params,
+                o.model_copy(update={"n_nodes": o.fine_n_nodes, "fine_n_nodes": None}),
+                seeds=self.seeds,
+                action_space=self.action_space,
+                smooth_abs_w=smooth_abs_w,
+                coarse_nodes=None,
+            )
+            self.fine._coarse = self._coarse
         self.build_time_s = time.perf_counter() - t0
 
     # ---- public API -----------------------------------------------------------------------
@@ -203,6 +256,19 @@ class GaitSolver:
     def n_x(self) -> int:
         """Length of the decision vector (of :attr:`WarmStart.x`)."""
         return self.nlp.layout.n_x
+
+    def mesh_for(self, step_time_s: float) -> GaitSolver:
+        """The mesh for a step of ``step_time_s`` [s]: this one, or :attr:`fine` when the
+        interval ``step_time_s / (n_nodes - 1)`` would exceed ``max_mesh_interval_s``."""
+        h = step_time_s / (self.options.n_nodes - 1)
+        if self.fine is not None and h > self.options.max_mesh_interval_s:
+            return self.fine
+        return self
+
+    def predicted_step_time_s(self, action: np.ndarray) -> float:
+        """``step_length / velocity`` of the action, within the step-time bounds [s]."""
+        lo, hi = self.options.step_time_bounds_s
+        return float(np.clip(action[4] / action[0], lo, hi))
 
     def parameters(self, action: np.ndarray) -> np.ndarray:
         """``(10,)`` NLP parameter vector ``[action, delta]``."""
@@ -215,8 +281,7 @@ class GaitSolver:
             self.seeds,
             key=lambda s: float(np.linalg.norm(space.scaled(s.action) - space.scaled(action))),
         )
-        lo, hi = self.options.step_time_bounds_s
-        T = float(np.clip(action[4] / action[0], lo, hi))
+        T = self.predicted_step_time_s(action)
         return col.guess_from_seed(self.nlp, seed, step_time_s=T)
 
     def solve(
@@ -230,8 +295,9 @@ class GaitSolver:
 
         Args:
             action: ``(5,)`` essential-constraint targets [m/s, -, m, m/s, m].
-            warm_start: a previous solution of this same NLP (same model and options). Its duals
-                are used when both ``lam_g`` and ``lam_x`` fit this NLP, else a primal start.
+            warm_start: a previous solution of this same NLP (same model and options), on either
+                mesh. Its duals are used when both ``lam_g`` and ``lam_x`` fit the mesh chosen
+                for ``action``, else a primal start (resampled from the other mesh).
             progress: called as ``progress(iteration, objective)`` every IPOPT iteration.
 
         Returns:
@@ -244,35 +310,65 @@ class GaitSolver:
         a = self.action_space.check(action)
         p = self.parameters(a)
         deadline = time.perf_counter() + self.options.max_wall_time_s
-        self._forwarder.iteration = 0
-        self._forwarder.deadline = deadline
-        if self._coarse is not None:
-            self._coarse._forwarder.iteration = 0
-            self._coarse._forwarder.deadline = deadline
+        for s in (self, self._coarse, self.fine):
+            if s is not None:
+                s._forwarder.iteration = 0
+                s._forwarder.deadline = deadline
+        mesh = self.mesh_for(self.predicted_step_time_s(a))
         if warm_start is not None:
-            x0 = np.asarray(warm_start.x, dtype=float)
-            if x0.shape != (self.n_x,):
-                raise InputError(
-                    "warm_start.x",
-                    f"has {x0.size} values, this NLP has {self.n_x}",
-                    "warm-start only from a solution of the same options (n_nodes, scheme)",
-                )
-            sol = self._run(x0, p, warm_start, progress)
+            fitted = self._fit_warm_start(warm_start, mesh)
+            sol = mesh._run(np.asarray(fitted.x, dtype=float), p, fitted, progress)
             if sol.status != "Solve_Succeeded" and time.perf_counter() < deadline:
                 # A far or poor warm start: retry once cold.
-                retry = self._cold_solve(a, p, progress)
+                retry = mesh._cold_solve(a, p, progress)
                 note = (
                     f"cold retry after the warm start ended with {sol.status} at "
                     f"{sol.iterations} iterations"
                 )
                 sol = _chain(sol, retry, note)
         else:
-            sol = self._cold_solve(a, p, progress)
-        result = self._result(a, p, sol, warm_started=warm_start is not None)
+            sol = mesh._cold_solve(a, p, progress)
+        if (
+            sol.status == "Solve_Succeeded"
+            and mesh is self
+            and self.fine is not None
+            and self.mesh_for(float(sol.x[self.nlp.layout.T])) is self.fine
+            and time.perf_counter() < deadline
+        ):
+            # the step came out slower than predicted: too coarse a mesh for it
+            T = float(sol.x[self.nlp.layout.T])
+            fine = self.fine
+            fine._forwarder.iteration = self._forwarder.iteration
+            refined = fine._run(col.resample(self.nlp, sol.x, fine.nlp), p, None, progress)
+            note = (
+                f"re-solved on the {fine.options.n_nodes}-node mesh: T = {T:.3f} s gives "
+                f"h = {1e3 * T / (self.options.n_nodes - 1):.0f} ms on {self.options.n_nodes} "
+                f"nodes, above max_mesh_interval_s"
+            )
+            sol = _chain(sol, refined, note)
+            mesh = fine
+        result = mesh._result(a, p, sol, warm_started=warm_start is not None)
+        result = result.model_copy(update={"options_hash": self.options.options_hash()})
         if result.success and self.options.poincare_stability:
             stability = gait_stability(result, self.params, epsilon=self.options.epsilon)
             result = result.model_copy(update={"stability": stability})
         return result
+
+    def _fit_warm_start(self, warm_start: WarmStart, mesh: GaitSolver) -> WarmStart:
+        """``warm_start`` for ``mesh``: as given when it fits, else resampled from the other
+        mesh (primal only)."""
+        x0 = np.asarray(warm_start.x, dtype=float)
+        if x0.shape == (mesh.n_x,):
+            return warm_start
+        for other in (self, self.fine):
+            if other is not None and other is not mesh and x0.shape == (other.n_x,):
+                return WarmStart(x=col.resample(other.nlp, x0, mesh.nlp).tolist())
+        sizes = " or ".join(str(s.n_x) for s in (self, self.fine) if s is not None)
+        raise InputError(
+            "warm_start.x",
+            f"has {x0.size} values, this NLP has {sizes}",
+            "warm-start only from a solution of the same options (n_nodes, scheme)",
+        )
 
     def _cold_solve(
         self, a: np.ndarray, p: np.ndarray, progress: ProgressCallback | None

@@ -45,6 +45,18 @@ class SolverOptions(BaseModel):
     epsilon: Annotated[float, Field(gt=0)] = 15.0
     step_time_bounds_s: tuple[float, float] = (0.3, 1.4)
     min_normal_force_n: Annotated[float, Field(ge=0)] = 10.0
+    #: Design friction coefficient of the stance force and the impact impulse,
+    #: ``|f_x| <= mu_design f_z`` at every collocation point and at impact. None: 0.8 times the
+    #: model's ``mu`` (``AmberParams.friction_coefficient``); a value above ``mu`` is refused.
+    mu_design: Annotated[float, Field(gt=0)] | None = None
+    #: Peak ``c`` [m] of the swing-toe clearance profile ``h(tau) >= c 4 tau (1 - tau)``
+    #: enforced at every interior collocation point (capped by the clearance target); 0: only
+    #: ``h >= 0``.
+    swing_clearance_m: Annotated[float, Field(ge=0, le=0.05)] = 0.015
+    #: Node count of the finer mesh for slow steps (None: always ``n_nodes``), used when the
+    #: mesh interval ``T / (n_nodes - 1)`` would exceed ``max_mesh_interval_s``.
+    fine_n_nodes: Annotated[int, Field(ge=5, le=200)] | None = 24
+    max_mesh_interval_s: Annotated[float, Field(gt=0)] = 0.07
     print_level: Annotated[int, Field(ge=0, le=12)] = 0
     #: Linearize the closed-loop Poincare map of every solved gait (forward simulation, ~1 s)
     #: and report it in ``GaitResult.stability``; a gait with max |lambda| >= 1 is unstable.

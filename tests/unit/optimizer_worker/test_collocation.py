@@ -8,8 +8,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from shared import bezier
 from services.optimizer_worker import collocation as col
+from shared import bezier
 from shared.robot_model import AmberParams
 
 
@@ -145,3 +145,91 @@ def test_resample_keeps_globals_and_end_points(nlp: col.GaitNlp) -> None:
         assert np.allclose(a[name][[0, -1]], b[name][[0, -1]])
     # the fine guess interpolates the coarse one: midway point of the coarse mesh is matched
     assert np.allclose(b["q"][8], a["q"][6])
+
+
+def test_friction_cone_function_is_negative_exactly_inside_the_design_cone() -> None:
+    cone = col.friction_cone_function(0.48)
+    assert np.allclose(np.asarray(cone([10.0, 100.0])).ravel(), [10.0 - 48.0, -10.0 - 48.0])
+    inside = [[47.9, 100.0], [-47.9, 100.0], [0.0, 1.0]]
+    outside = [[48.1, 100.0], [-48.1, 100.0], [1.0, 0.0]]
+    assert all(np.max(np.asarray(cone(f))) < 0 for f in inside)
+    assert all(np.max(np.asarray(cone(f))) > 0 for f in outside)
+
+
+def test_clearance_profile_vanishes_at_the_ends_and_peaks_at_mid_swing() -> None:
+    tau = np.linspace(0.0, 1.0, 201)
+    prof = col.clearance_profile(tau, 0.015)
+    assert prof[0] == prof[-1] == 0.0
+    assert prof[100] == pytest.approx(0.015) and np.max(prof) == pytest.approx(0.015)
+
+
+def test_swing_clearance_function_matches_pinocchio_toe_height() -> None:
+    import pinocchio as pin
+
+    from services.optimizer_worker.dynamics import build_dynamics
+    from shared.robot_model import LEFT_TOE, build_pinocchio_model
+
+    params = AmberParams()
+    f = col.swing_clearance_function(build_dynamics(params))
+    model = build_pinocchio_model(params)
+    data = model.createData()
+    seed = col.PAPER_ASTAR_SEED
+    for tau in (0.2, 0.5, 0.8):
+        q = col.manifold_configuration(params, seed.alpha, seed.theta_plus, seed.theta_minus, tau)
+        pin.framesForwardKinematics(model, data, q)
+        z = data.oMf[model.getFrameId(LEFT_TOE)].translation[2]
+        height, margin = (float(v) for v in f(q, tau, 0.02))
+        assert height == pytest.approx(z, abs=1e-12)
+        assert margin == pytest.approx(z - 0.02 * 4 * tau * (1 - tau), abs=1e-12)
+
+
+def test_design_friction_above_mu_is_refused_by_the_nlp() -> None:
+    from shared.errors import InputError
+
+    s = col.NlpStructure(
+        n_nodes=5, scheme="hermite_simpson", epsilon=15.0, min_normal_force_n=10.0,
+        mu_design=0.7,
+    )
+    with pytest.raises(InputError) as info:
+        col.build_nlp(AmberParams(), s)
+    assert info.value.field == "structure.mu_design"
+
+
+def test_margins_enter_the_friction_and_swing_rows() -> None:
+    """The friction rows use mu_design and the swing rows the capped clearance profile."""
+    params = AmberParams()
+    s = col.NlpStructure(
+        n_nodes=5, scheme="hermite_simpson", epsilon=15.0, min_normal_force_n=10.0,
+        mu_design=0.3, swing_clearance_m=0.02,
+    )
+    nlp = col.build_nlp(params, s)
+    x0 = col.guess_from_seed(nlp, col.PAPER_ASTAR_SEED)
+    parts = nlp.layout.unpack(x0)
+    parts["lam"][:, 0], parts["lam"][:, 1] = 30.0, 100.0
+    parts["impulse"] = np.array([3.0, 10.0])
+    x = nlp.layout.pack(parts)
+    g_fun = ca.Function("g", [nlp.x, nlp.p], [nlp.g])
+    by_name = {name: (st, e) for name, st, e in nlp.blocks}
+
+    def rows(name: str, p: np.ndarray) -> np.ndarray:
+        st, e = by_name[name]
+        return np.asarray(g_fun(x, p)).ravel()[st:e]
+
+    delta = np.array([0.005, 0.0, 0.0, 0.005, 0.005])
+    p = np.r_[col.PAPER_ASTAR_SEED.action, delta]
+    assert np.allclose(rows("friction[3]", p), [30.0 - 30.0, -30.0 - 30.0])
+    assert np.allclose(rows("impulse_friction", p), [0.0, -6.0])
+    # swing rows: toe height minus the profile at the point's phase
+    dyn_f = col.swing_clearance_function(nlp.dynamics)
+    vc = col.virtual_constraint_function(params, epsilon=15.0)
+    k = 4
+    tau_k = float(vc(parts["q"][k], parts["v"][k], parts["a"][k], parts["alpha"],
+                     parts["theta_plus"], parts["theta_minus"])[4])
+    height = float(dyn_f(parts["q"][k], tau_k, 0.0)[0])
+    assert float(rows(f"swing_height[{k}]", p)[0]) == pytest.approx(
+        height - 0.02 * 4 * tau_k * (1 - tau_k), abs=1e-12)
+    # capped by the clearance target a_2 - delta_2
+    low = p.copy()
+    low[2] = 0.01
+    assert float(rows(f"swing_height[{k}]", low)[0]) == pytest.approx(
+        height - 0.01 * 4 * tau_k * (1 - tau_k), abs=1e-12)

@@ -11,6 +11,10 @@ from shared.robot_model import AmberParams
 from shared.schemas.gait import GaitRequest, SolverOptions, WarmStart
 
 A_STAR = [0.4399, 0.5425, 0.0759, -0.6040, 0.3190]
+#: The gait that fell in the demo: without a friction margin its impact used |Fx|/Fz = 0.59997.
+DEMO_FALL = [0.6, 0.6, 0.13, -0.2, 0.3]
+#: The slow corner of the action space (v = 0.3 m/s, L = 0.4 m: predicted T = 1.33 s).
+SLOW_CORNER = [0.3, 0.6, 0.05, -0.2, 0.4]
 
 
 @pytest.fixture(scope="module")
@@ -164,3 +168,121 @@ def test_solved_gait_reports_its_poincare_stability(astar_result) -> None:  # ty
     assert st.max_abs_eigenvalue == max(st.eigenvalues_abs)
     assert len(st.eigenvalues_abs) == 10
 
+
+
+@pytest.fixture(scope="module")
+def demo_fall_result(solver: GaitSolver):  # type: ignore[no-untyped-def]
+    return solver.solve(DEMO_FALL)
+
+
+@pytest.fixture(scope="module")
+def slow_result(solver: GaitSolver):  # type: ignore[no-untyped-def]
+    return solver.solve(SLOW_CORNER)
+
+
+def _pinocchio_contact_forces(result):  # type: ignore[no-untyped-def]
+    """Stance forces from the trajectory's q, v, a, u by Pinocchio's rnea (least squares on
+    ``rnea - B u = J_R^T lambda``) and the impact impulse by ``impulseDynamics`` at x^-."""
+    import pinocchio as pin
+
+    from shared.robot_model import LEFT_TOE, RIGHT_TOE, build_pinocchio_model
+
+    model = build_pinocchio_model(AmberParams())
+    data = model.createData()
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    right, left = model.getFrameId(RIGHT_TOE), model.getFrameId(LEFT_TOE)
+    tr = result.trajectory
+    forces = []
+    for q, v, a, u in zip(tr.q, tr.v, tr.a, tr.u_nm, strict=True):
+        q, v, a = np.asarray(q), np.asarray(v), np.asarray(a)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        J = pin.getFrameJacobian(model, data, right, lwa)[[0, 2], :]
+        gen = np.zeros(7)
+        gen[3:] = u
+        lam, *_ = np.linalg.lstsq(J.T, pin.rnea(model, data, q, v, a) - gen, rcond=None)
+        forces.append(lam)
+    q_m, v_m = np.asarray(tr.x_minus[:7]), np.asarray(tr.x_minus[7:])
+    pin.computeJointJacobians(model, data, q_m)
+    pin.updateFramePlacements(model, data)
+    J_l = pin.getFrameJacobian(model, data, left, lwa)[[0, 2], :]
+    pin.impulseDynamics(model, data, q_m, v_m, J_l, 0.0, 0.0)
+    return np.asarray(forces), np.asarray(data.impulse_c).copy()
+
+
+def test_friction_margin_holds_at_every_point_and_at_impact(  # type: ignore[no-untyped-def]
+    solver: GaitSolver, demo_fall_result, slow_result
+) -> None:
+    mu = AmberParams().friction_coefficient
+    assert solver.mu_design == pytest.approx(0.8 * mu)
+    for r in (demo_fall_result, slow_result):
+        assert r.success, r.message
+        forces, impulse = _pinocchio_contact_forces(r)
+        assert np.all(forces[:, 1] >= solver.options.min_normal_force_n - 1e-5)
+        assert np.all(np.abs(forces[:, 0]) <= solver.mu_design * forces[:, 1] + 1e-5)
+        assert impulse[1] > 0
+        assert abs(impulse[0]) <= solver.mu_design * impulse[1] + 1e-6
+    # the demo gait's impact sat on the physical cone (0.59997 of mu = 0.6); now on the design one
+    forces, impulse = _pinocchio_contact_forces(demo_fall_result)
+    assert abs(impulse[0]) / impulse[1] == pytest.approx(solver.mu_design, abs=1e-3)
+    assert abs(impulse[0]) / impulse[1] < mu - 0.1
+
+
+def test_dense_swing_clearance_profile_holds(  # type: ignore[no-untyped-def]
+    solver: GaitSolver, astar_result, demo_fall_result, slow_result
+) -> None:
+    from services.optimizer_worker.certify_checks import dense_swing_clearance
+
+    for r in (astar_result, demo_fall_result, slow_result):
+        check = dense_swing_clearance(r, AmberParams(), options=solver.options, n_samples=400)
+        assert check.tau.size == 400
+        assert check.peak_m == pytest.approx(solver.options.swing_clearance_m)
+        # the profile holds between the collocation points too (0.01 mm tolerance)
+        assert check.min_margin_m >= -1e-5, (r.action, check.min_margin_tau)
+        # away from lift-off and touchdown the toe is clearly off the ground
+        assert check.min_height_m >= 0.3 * check.peak_m
+
+
+def test_dense_check_refuses_too_few_samples(astar_result) -> None:  # type: ignore[no-untyped-def]
+    from services.optimizer_worker.certify_checks import dense_swing_clearance
+
+    with pytest.raises(InputError) as info:
+        dense_swing_clearance(astar_result, AmberParams(), options=SolverOptions(), n_samples=50)
+    assert info.value.field == "n_samples"
+
+
+def test_slow_corner_is_solved_on_the_fine_mesh_and_does_not_drift(  # type: ignore[no-untyped-def]
+    solver: GaitSolver, slow_result
+) -> None:
+    from services.optimizer_worker.verify import simulate_gait
+
+    r = slow_result
+    assert r.success, r.message
+    assert solver.fine is not None
+    assert len(r.trajectory.q) == 2 * solver.options.fine_n_nodes - 1
+    assert r.step_time_s / (solver.options.fine_n_nodes - 1) <= solver.options.max_mesh_interval_s
+    assert r.options_hash == solver.options.options_hash()
+    report, _ = simulate_gait(r, AmberParams(), n_steps=30, epsilon=solver.options.epsilon)
+    assert not report.fell and report.n_completed == 30
+    drift = max(report.step_time_rel_error_max, report.velocity_rel_error_max,
+                report.step_length_rel_error_max)
+    assert drift <= 0.01
+
+
+def test_warm_start_from_the_other_mesh_is_resampled(  # type: ignore[no-untyped-def]
+    solver: GaitSolver, slow_result
+) -> None:
+    # a neighbour of the slow corner that is fast enough for the 16-node mesh (T = 1.0 s)
+    neighbour = [0.35, 0.6, 0.05, -0.2, 0.35]
+    assert solver.mesh_for(solver.predicted_step_time_s(np.asarray(neighbour))) is solver
+    assert len(slow_result.warm_start.x) == solver.fine.n_x != solver.n_x
+    r = solver.solve(neighbour, warm_start=slow_result.warm_start)
+    assert r.success and r.warm_started and "cold retry" not in r.message, r.message
+    assert len(r.trajectory.q) == 2 * solver.options.n_nodes - 1
+
+
+def test_design_friction_above_mu_is_refused() -> None:
+    with pytest.raises(InputError) as info:
+        GaitSolver(AmberParams(), SolverOptions(mu_design=0.61))
+    assert info.value.field == "options.mu_design"
+    assert "0.61" in info.value.problem and "mu = 0.6" in info.value.problem
