@@ -86,11 +86,14 @@ def test_standalone_module_entries_share_the_boundary() -> None:
         )
         assert done.returncode == ExitStatus.USAGE, done.stderr
         assert "never meet" in done.stderr and "Traceback" not in done.stderr
-    done = subprocess.run(
-        [sys.executable, "-m", "services.learner.commands", "prefer", "--bogus"],
-        cwd=REPO_ROOT, text=True, capture_output=True, timeout=120, check=False,
-    )
-    assert done.returncode == ExitStatus.USAGE and "Usage:" in done.stderr
+    for module in ("services.learner.commands", "services.local.router"):
+        args = ["prefer", "--bogus"] if module.endswith("commands") else ["--bogus"]
+        done = subprocess.run(
+            [sys.executable, "-m", module, *args],
+            cwd=REPO_ROOT, text=True, capture_output=True, timeout=120, check=False,
+        )
+        assert done.returncode == ExitStatus.USAGE, done.stderr
+        assert "Usage:" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_worker_settings_error_is_reported_after_the_thread_reexec() -> None:
