@@ -23,11 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,8 +32,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import redis  # noqa: E402
-
+from services.local.harness import RedisServer, WorkerProcess  # noqa: E402
 from services.optimizer_worker.celery_app import make_app  # noqa: E402
 from services.optimizer_worker.client import submit_batch  # noqa: E402
 from services.optimizer_worker.settings import WorkerSettings  # noqa: E402
@@ -45,87 +40,14 @@ from shared.action_space import ActionSpace  # noqa: E402
 from shared.schemas.gait import SolverOptions  # noqa: E402
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
-    binary = shutil.which("redis-server")
-    if binary is None:
-        sys.exit("redis-server not found: install it (scripts/test.sh does)")
-    port = free_port()
-    proc = subprocess.Popen(
-        [binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
-         "--dir", str(workdir)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+def worker_process(url: str, *, concurrency: int, options: SolverOptions, log: Path, warm: bool
+                   ) -> WorkerProcess:
+    """A worker with ``concurrency`` pool processes, warm starts on or off (not started)."""
+    return WorkerProcess(
+        url, log_path=log, name=f"bench{concurrency}-{os.getpid()}", concurrency=concurrency,
+        solver_options=options,
+        env={"GAITPREF_MAX_WARM_START_DISTANCE": "4.0" if warm else "0"},
     )
-    url = f"redis://127.0.0.1:{port}/0"
-    client = redis.Redis.from_url(url)
-    for _ in range(200):
-        try:
-            client.ping()
-            return proc, url
-        except redis.exceptions.ConnectionError:
-            time.sleep(0.02)
-    proc.kill()
-    sys.exit("redis-server did not start")
-
-
-def start_worker(
-    url: str, *, concurrency: int, options: SolverOptions, log: Path, warm: bool
-) -> subprocess.Popen[bytes]:
-    env = dict(os.environ)
-    env.update(
-        OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
-        GAITPREF_SOLVER_OPTIONS=options.model_dump_json(),
-        GAITPREF_MAX_WARM_START_DISTANCE="4.0" if warm else "0",
-        GAITPREF_WORKER_LOG_LEVEL="INFO",
-    )
-    with log.open("ab") as fh:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.optimizer_worker.worker_commands", "worker",
-             "--concurrency", str(concurrency), "--broker", url,
-             "--hostname", f"bench{concurrency}-{os.getpid()}@localhost"],
-            cwd=REPO, env=env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
-        )
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        text = log.read_text(errors="replace")
-        if " ready." in text and text.count("built NLP") >= concurrency:
-            return proc
-        if proc.poll() is not None:
-            sys.exit(f"worker exited:\n{text[-2000:]}")
-        time.sleep(0.1)
-    stop(proc)
-    sys.exit("worker not ready")
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
-def group_cpu_s(pgid: int) -> float:
-    """CPU time [s] (user + system) of the live processes in process group ``pgid`` (Linux)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid:  # fields[2] = pgrp (after state, ppid)
-            total += int(fields[11]) + int(fields[12])  # utime, stime
-    return total / tick
 
 
 def median(xs: list[float]) -> float:
@@ -150,13 +72,13 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     actions = grid[rng.choice(len(grid), size=args.gaits, replace=False)].tolist()
 
-    tmp = Path(tempfile.mkdtemp(prefix="batch_bench_"))
-    redis_proc, url = start_redis(tmp)
-    client = redis.Redis.from_url(url)
-    settings = WorkerSettings(broker_url=url, solver_options=options)
-    app = make_app(settings)
     figures: dict[str, float] = {}
-    try:
+    with tempfile.TemporaryDirectory(prefix="batch_bench_") as tmpdir, \
+            RedisServer(Path(tmpdir) / "redis") as redis_server:
+        tmp = Path(tmpdir)
+        url = redis_server.url
+        client = redis_server.client()
+        app = make_app(WorkerSettings(redis=redis_server.settings(), solver_options=options))
         walls: dict[int, list[float]] = {1: [], 2: []}
         cores: dict[int, list[float]] = {1: [], 2: []}
         cpu_s: dict[int, list[float]] = {1: [], 2: []}
@@ -166,19 +88,15 @@ def main() -> None:
         for rep in range(args.repeats):
             for n_proc in (1, 2):  # interleaved, so a change in the machine's load hits both
                 client.delete(*client.keys("gaitpref:gait:*") or ["-"])
-                worker = start_worker(
-                    url, concurrency=n_proc, options=options,
-                    log=tmp / f"w{n_proc}-{rep}.log", warm=False,
-                )
-                load = os.getloadavg()[0]
-                try:
-                    cpu0 = group_cpu_s(worker.pid)
+                with worker_process(url, concurrency=n_proc, options=options,
+                                    log=tmp / f"w{n_proc}-{rep}.log", warm=False) as worker:
+                    worker.wait_ready(timeout_s=300)
+                    load = os.getloadavg()[0]
+                    cpu0 = worker.cpu_s()
                     t0 = time.perf_counter()
                     outcomes = submit_batch(actions, app=app).results(timeout_s=1800)
                     wall = time.perf_counter() - t0
-                    cpu = group_cpu_s(worker.pid) - cpu0
-                finally:
-                    stop(worker)
+                    cpu = worker.cpu_s() - cpu0
                 cores[n_proc].append(cpu / wall)
                 cpu_s[n_proc].append(cpu)
                 walls[n_proc].append(wall)
@@ -194,9 +112,9 @@ def main() -> None:
                        cpu_s_per_gait=median(cpu_s[1] + cpu_s[2]) / args.gaits)
 
         # Queue overhead and cache hits (the 2-process run left the gaits cached).
-        worker = start_worker(url, concurrency=1, options=options, log=tmp / "w_lat.log",
-                              warm=True)
-        try:
+        with worker_process(url, concurrency=1, options=options, log=tmp / "w_lat.log",
+                            warm=True) as worker:
+            worker.wait_ready(timeout_s=300)
             cached = [a for a, o in zip(actions, outcomes, strict=True) if o.success] or actions
             # Upper bound of the queue overhead: the whole round trip of a task that does no
             # solve (publish, broker, worker's cache GET + JSON of a full gait, result store,
@@ -222,8 +140,6 @@ def main() -> None:
                 out = submit_batch([a], app=app).results(timeout_s=30)[0]
                 hits.append(time.perf_counter() - t0)
                 assert out.cache_hit or not out.success
-        finally:
-            stop(worker)
         figures.update(
             queue_overhead_median_ms=1e3 * median(overhead),
             queue_overhead_batched_ms=1e3 * amortized,
@@ -251,10 +167,6 @@ def main() -> None:
               f"{per_core:>12.0f}{'':>12}")
         if args.json:
             print(json.dumps(figures, indent=2))
-    finally:
-        redis_proc.send_signal(signal.SIGTERM)
-        redis_proc.wait(timeout=10)
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -14,8 +14,9 @@ robot, the learner and an independent probe are clients, each with its own sessi
 3. Simulator speed: a 10 s trial of the a* gait on the numerical core alone and through the
    robot node at full speed (telemetry encoded and published); reports the real-time factor.
 
-The bridge and the robot run as their own processes (``python -m services.robot_bridge.bridge``
-and ``... .sim_robot``, configured by environment), as deployed; they are stopped by pid.
+The bridge and the robot run as their own processes (``gaitpref bridge`` and ``gaitpref
+sim-robot``, from :func:`services.local.harness.robot_processes`), as deployed; they are stopped
+by pid.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bridge_bench.py`` (about 90 s).
 """
@@ -25,10 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import threading
 import time
@@ -40,85 +38,19 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from services.robot_bridge.client import RobotClient  # noqa: E402
+from services.local.harness import TelemetryProbe, robot_processes, wait_alive  # noqa: E402
 from services.robot_bridge.gaits import command_from_released  # noqa: E402
-from services.robot_bridge.settings import ZenohSettings  # noqa: E402
-from services.robot_bridge.summary import TelemetryLog  # noqa: E402
-from services.robot_bridge.transport import open_session  # noqa: E402
 from shared import keys, released_gaits  # noqa: E402
+from shared.robot_client import RobotClient  # noqa: E402
 from shared.robot_sim import AmberSim  # noqa: E402
 from shared.schemas.bridge import (  # noqa: E402
     EVENT_END,
     GaitCommand,
     TrialControl,
     TrialSummary,
-    decode_telemetry,
 )
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def spawn(endpoint: str, robot_id: str, real_time_factor: float) -> list[subprocess.Popen[bytes]]:
-    """The bridge (router, listening) and the simulated robot (client), each its own process."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    bridge_env = {**env, "GAITPREF_BRIDGE_ROBOT_ID": robot_id,
-                  "GAITPREF_BRIDGE_LISTEN": json.dumps([endpoint])}
-    robot_env = {**env, "GAITPREF_BRIDGE_SIM_ROBOT_ID": robot_id,
-                 "GAITPREF_BRIDGE_SIM_CONNECT": json.dumps([endpoint]),
-                 "GAITPREF_BRIDGE_SIM_REAL_TIME_FACTOR": str(real_time_factor)}
-    out = []
-    for module, e in (("services.robot_bridge.bridge", bridge_env),
-                      ("services.robot_bridge.sim_robot", robot_env)):
-        out.append(subprocess.Popen([sys.executable, "-m", module], cwd=REPO_ROOT, env=e,
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        if module.endswith("bridge"):
-            wait_port(endpoint)
-    return out
-
-
-def wait_port(endpoint: str, timeout_s: float = 60.0) -> None:
-    """Block until something listens on ``tcp/host:port``."""
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, int(port))) == 0:
-                return
-        time.sleep(0.05)
-    raise SystemExit(f"nothing listens on {endpoint} after {timeout_s} s")
-
-
-def stop(procs: list[subprocess.Popen[bytes]]) -> None:
-    """SIGINT each process by pid (clean shutdown), SIGKILL if it lingers."""
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=10)
-
-
-def wait_alive(session: Any, robot_id: str, timeout_s: float = 60.0) -> None:
-    """Block until both liveliness tokens (bridge and robot) are visible."""
-    want = {keys.robot_key(robot_id, keys.ALIVE_ROBOT_LEAF),
-            keys.robot_key(robot_id, keys.ALIVE_BRIDGE_LEAF)}
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        replies = session.liveliness().get(f"{keys.ROBOTS_PREFIX}/{robot_id}/alive/*",
-                                           timeout=1.0)
-        got = {str(r.ok.key_expr) for r in replies if r.ok is not None}
-        if want <= got:
-            time.sleep(1.0)  # the bridge learns the robot's model id from robot/info
-            return
-        time.sleep(0.2)
-    raise SystemExit(f"bridge or robot did not come up within {timeout_s} s")
+from shared.transport import open_session  # noqa: E402
+from shared.zenoh_settings import ZenohSettings  # noqa: E402
 
 
 def percentile(xs: list[float], p: float) -> float:
@@ -165,35 +97,21 @@ def main(argv: list[str] | None = None) -> int:
           f"{core['x_real_time']:.1f}x real time ({core['cpu_s']:.2f} s CPU = "
           f"{core['x_real_time_per_cpu']:.1f}x per core)")
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    client_cfg = ZenohSettings(mode="client", connect=[endpoint])
-    procs = spawn(endpoint, "bench", args.real_time_factor)
-    try:
+    with robot_processes("bench", real_time_factor=args.real_time_factor) as endpoint:
+        client_cfg = ZenohSettings(mode="client", connect=[endpoint])
         with open_session(client_cfg) as s_learner, open_session(client_cfg) as s_probe, \
                 RobotClient(s_learner, "bench") as client:
             wait_alive(s_probe, "bench")
+            time.sleep(1.0)  # the bridge learns the robot's model id from robot/info
 
             # ---- 1. telemetry ---------------------------------------------------------------
-            listener = TelemetryLog(trial_id="bench")
-            arrivals: list[float] = []
-            lock = threading.Lock()
-
-            def on_batch(sample: Any) -> None:
-                batch = decode_telemetry(sample.payload.to_bytes())
-                with lock:
-                    listener.add(batch)
-                    arrivals.append(time.monotonic())
-
-            sub = s_probe.declare_subscriber(
-                keys.robot_key("bench", keys.ROBOT_TELEMETRY_LEAF), on_batch
-            )
-            time.sleep(0.3)
-            summary = client.run_trial(a_star, timeout_s=args.telemetry_s * 2 + 60)
-            time.sleep(0.2)
-            sub.undeclare()
+            with TelemetryProbe(s_probe, "bench", trial_id="bench", settle_s=0.3) as tel_probe:
+                summary = client.run_trial(a_star, timeout_s=args.telemetry_s * 2 + 60)
+                time.sleep(0.2)
+            listener = tel_probe.log
             assert isinstance(summary, TrialSummary), summary
             expected = round(args.telemetry_s * 1000)
-            span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
+            span = tel_probe.wall_span_s
             t_frames = np.asarray(listener.concat("t_s"))
             first_batch = listener.batches[0].n if listener.batches else 0
             tel = {
@@ -218,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             # ---- 2. gait-command latency ----------------------------------------------------
             latencies: list[float] = []
             one_hop: list[float] = []
+            lock = threading.Lock()
 
             def timer(store: list[float]) -> Any:
                 def on_gait(sample: Any) -> None:
@@ -295,25 +214,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"estop learner->bridge->robot: {len(ems)}/{args.commands} delivered; "
                   f"median {statistics.median(ems):.2f} ms, p99 {percentile(ems, 99):.2f} ms, "
                   f"max {ems[-1]:.2f} ms")
-    finally:
-        stop(procs)
 
     # ---- 3b. simulator speed through the node (telemetry encoded + published) ---------------
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    client_cfg = ZenohSettings(mode="client", connect=[endpoint])
-    procs = spawn(endpoint, "speed", 0.0)
-    try:
-        with open_session(client_cfg) as s_learner, RobotClient(s_learner, "speed") as client:
-            wait_alive(s_learner, "speed")
-            cmd = a_star.model_copy(update={"trial_id": "speed", "duration_s": args.sim_trial_s})
-            client.send_gait(cmd)
-            client.wait_state("speed", "accepted")
-            t0 = time.perf_counter()
-            client.control("start", "speed")
-            s = client.wait_summary("speed", timeout_s=120)
-            wall = time.perf_counter() - t0
-    finally:
-        stop(procs)
+    with robot_processes("speed", real_time_factor=0.0) as endpoint, \
+            open_session(ZenohSettings(mode="client", connect=[endpoint])) as s_learner, \
+            RobotClient(s_learner, "speed") as client:
+        wait_alive(s_learner, "speed")
+        time.sleep(1.0)  # the bridge learns the robot's model id from robot/info
+        cmd = a_star.model_copy(update={"trial_id": "speed", "duration_s": args.sim_trial_s})
+        client.send_gait(cmd)
+        client.wait_state("speed", "accepted")
+        t0 = time.perf_counter()
+        client.control("start", "speed")
+        s = client.wait_summary("speed", timeout_s=120)
+        wall = time.perf_counter() - t0
     node = {"sim_s": s.duration_s, "wall_s": wall, "x_real_time": s.duration_s / wall,
             "frames_lost": s.frames_lost}
     figures["sim_node"] = node
