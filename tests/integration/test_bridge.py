@@ -7,14 +7,9 @@ hung controller or a cut cable would; every process is stopped by pid and every 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
@@ -25,14 +20,18 @@ from typing import Any
 import numpy as np
 import pytest
 
+from services.local.harness import (
+    ManagedProcess,
+    TelemetryProbe,
+    loopback_endpoint,
+    sim_robot_process,
+)
 from services.robot_bridge.bridge import Bridge
-from services.robot_bridge.client import RobotClient
 from services.robot_bridge.gaits import command_from_released
-from services.robot_bridge.settings import BridgeSettings, SimRobotSettings, ZenohSettings
+from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
 from services.robot_bridge.sim_robot import SimRobot
-from services.robot_bridge.summary import TelemetryLog
-from services.robot_bridge.transport import open_session
 from shared import keys, released_gaits
+from shared.robot_client import RobotClient
 from shared.robot_sim import AmberSim, SimOptions
 from shared.schemas.bridge import (
     EVENT_END,
@@ -42,16 +41,12 @@ from shared.schemas.bridge import (
     decode_telemetry,
     encode_telemetry,
 )
+from shared.transport import open_session
+from shared.zenoh_settings import ZenohSettings
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +74,9 @@ def rig(
     sim: SimOptions | None = None,
 ) -> Iterator[Rig]:
     """Bridge (router, listening), robot and learner (clients), each with its own session."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = loopback_endpoint()
     bridge_settings = BridgeSettings(
-        robot_id=robot_id, listen=[endpoint], watchdog_timeout_s=watchdog_s,
+        robot_id=robot_id, zenoh={"listen": [endpoint]}, watchdog_timeout_s=watchdog_s,
         start_timeout_s=start_timeout_s,
     )
     with ExitStack() as stack:
@@ -90,7 +85,7 @@ def rig(
         robot = None
         if in_process_robot:
             robot_settings = SimRobotSettings(
-                robot_id=robot_id, connect=[endpoint], real_time_factor=real_time_factor,
+                robot_id=robot_id, zenoh={"connect": [endpoint]}, real_time_factor=real_time_factor,
                 sim=sim or SimOptions(),
             )
             robot_session = stack.enter_context(open_session(robot_settings.zenoh))
@@ -176,34 +171,19 @@ def test_wrong_alpha_falls_and_is_reported_as_a_fall(a_star: dict[str, Any]) -> 
 def test_telemetry_burst_at_1khz_real_time_arrives_without_loss(a_star: dict[str, Any]) -> None:
     duration_s = 3.0
     with rig("it-tel", real_time_factor=1.0) as r:
-        listener = TelemetryLog(trial_id="tel-1")
-        arrivals: list[float] = []
-        lock = threading.Lock()
-
-        def on_batch(sample: Any) -> None:
-            batch = decode_telemetry(sample.payload.to_bytes())
-            with lock:
-                listener.add(batch)
-                arrivals.append(time.monotonic())
-
-        sub = r.session.declare_subscriber(
-            keys.robot_key("it-tel", keys.ROBOT_TELEMETRY_LEAF), on_batch
-        )
-        time.sleep(0.2)
-        try:
+        with TelemetryProbe(r.session, "it-tel", trial_id="tel-1") as probe:
             cmd = command_from_released(a_star, trial_id="tel-1", n_steps=None,
                                         duration_s=duration_s)
             summary = r.client.run_trial(cmd, timeout_s=30)
-        finally:
-            sub.undeclare()
         assert isinstance(summary, TrialSummary) and summary.walked
         n = round(duration_s * 1000)
         assert summary.frames_received == n and summary.frames_lost == 0
+        listener = probe.log
         assert listener.frames_received == n and listener.frames_lost == 0
         t = np.asarray(listener.concat("t_s"))
         np.testing.assert_allclose(np.diff(t), 1e-3, atol=1e-9)
         # paced in real time: the frames took (about) as long to arrive as they cover
-        assert duration_s - 0.1 < arrivals[-1] - arrivals[0] < duration_s + 1.0
+        assert duration_s - 0.1 < probe.wall_span_s < duration_s + 1.0
 
 
 def test_a_slow_telemetry_listener_never_stalls_the_robot(
@@ -270,25 +250,13 @@ def test_emergency_stop_stops_the_robot_at_once(a_star: dict[str, Any]) -> None:
 
 
 @contextmanager
-def robot_process(endpoint: str, robot_id: str, logfile: Path) -> Iterator[subprocess.Popen[bytes]]:
-    """The simulated robot as its own process (``python -m services.robot_bridge.sim_robot``)."""
-    env = {
-        **os.environ,
-        "OMP_NUM_THREADS": "1",
-        "GAITPREF_BRIDGE_SIM_ROBOT_ID": robot_id,
-        "GAITPREF_BRIDGE_SIM_CONNECT": json.dumps([endpoint]),
-        "GAITPREF_BRIDGE_SIM_REAL_TIME_FACTOR": "1.0",
-    }
-    with logfile.open("wb") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.robot_bridge.sim_robot"],
-            cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-        )
-        try:
-            yield proc
-        finally:
-            proc.kill()  # SIGKILL also ends a stopped process
-            proc.wait(timeout=10)
+def robot_process(endpoint: str, robot_id: str, logfile: Path) -> Iterator[ManagedProcess]:
+    """The simulated robot as its own process (``gaitpref sim-robot``, paced in real time)."""
+    proc = sim_robot_process(endpoint, robot_id, real_time_factor=1.0, log_path=logfile).start()
+    try:
+        yield proc
+    finally:
+        proc.kill()  # SIGKILL also ends a stopped process
 
 
 def _start_long_trial(r: Rig, a_star: dict[str, Any], trial_id: str) -> None:
