@@ -33,7 +33,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from shared.schemas.bridge import MAX_REASON_CHARS, Reason, TrialSummary
+from shared.schemas.bridge import MAX_REASON_CHARS, MAX_TRIAL_STEPS, Reason, TrialSummary
 
 EXPERIMENT_SCHEMA_VERSION = 1
 
@@ -213,8 +213,8 @@ class ExperimentConfig(BaseModel):
     #: ``default`` = ours (:class:`LearnerConfig()`), ``paper`` = the paper's algorithm.
     learner: Literal["default", "paper"] = "default"
     robot_id: Annotated[str, Field(min_length=1, max_length=64)] = "amber3m-sim"
-    #: Steps of each trial on the robot.
-    trial_steps: Annotated[int, Field(ge=1, le=10000)] = 10
+    #: Steps of each trial on the robot (at most a gait command's ``MAX_TRIAL_STEPS``, 2000).
+    trial_steps: Annotated[int, Field(ge=1, le=MAX_TRIAL_STEPS)] = 10
     #: Stop after this many told iterations (None = run until stopped).
     max_iterations: Annotated[int, Field(ge=1)] | None = None
     #: Longest wait for one batch of solves [s]; unfinished solves count as failed.
