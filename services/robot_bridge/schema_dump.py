@@ -46,14 +46,26 @@ def schemas() -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Write the schemas to the path in ``argv[0]``, or print them."""
+    """Write the schemas to the path in ``argv[0]``, or print them.
+
+    Raises:
+        InputError: the path cannot be written.
+    """
+    from shared.errors import InputError
+
     args = sys.argv[1:] if argv is None else argv
     text = json.dumps(schemas(), indent=2, sort_keys=True)
     if args:
-        Path(args[0]).write_text(text + "\n")
+        try:
+            Path(args[0]).write_text(text + "\n")
+        except OSError as exc:
+            raise InputError("out", f"cannot write {args[0]} ({exc.strerror})",
+                             "pass a path in an existing, writable folder") from None
     else:
         print(text)
 
 
 if __name__ == "__main__":
-    main()
+    from shared.cli import run_guarded
+
+    sys.exit(int(run_guarded(main)))

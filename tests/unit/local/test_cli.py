@@ -127,3 +127,14 @@ def test_client_commands_take_their_endpoint_from_the_settings(
     other = f"tcp/127.0.0.1:{free_port()}"
     assert main(["robot-trial", "--released", "amber_p:19", "--connect", other]) == 4
     assert other in capsys.readouterr().err
+
+
+def test_bridge_schemas_to_an_unwritable_path_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "missing-folder" / "schemas.json"
+    assert main(["bridge-schemas", str(target)]) is ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "out: cannot write" in err and "Fix:" in err and "Traceback" not in err
+    assert main(["bridge-schemas", str(tmp_path / "schemas.json")]) is ExitStatus.OK
+    assert "gaitpref.gait_command" in (tmp_path / "schemas.json").read_text()
