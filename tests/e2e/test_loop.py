@@ -17,101 +17,45 @@ from __future__ import annotations
 
 import os
 import queue
-import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 
 from services.learner.experiment import make_learner
-from services.learner.experiment_demo import (
-    HiddenUtility,
-    SimulatedOperator,
-    WorkerSubprocess,
-    free_port,
-)
 from services.learner.experiment_node import ExperimentClient
 from services.learner.experiment_store import ExperimentStore
-from services.robot_bridge.settings import ZenohSettings
-from services.robot_bridge.transport import open_session
+from services.local.demo import HiddenUtility, SimulatedOperator
+from services.local.harness import (
+    CLI_MODULE,
+    REPO_ROOT,
+    WorkerProcess,
+    bridge_process,
+    client_session,
+    endpoint_port,
+    gaitpref_process,
+    loopback_endpoint,
+    sim_robot_process,
+    wait_alive,
+    wait_port,
+)
 from shared import keys
 from shared.action_space import ActionSpace
 from shared.schemas.experiment import ExperimentState, Preference
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(300)]
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 ITERATIONS = 3
 #: The iteration answered with ``gaitpref prefer`` (the first prompt from this one on).
 CLI_FROM_ITERATION = 1
 
 
-class Proc:
-    """A ``python -m services.cli ...`` subprocess with its log, stopped by pid."""
-
-    def __init__(self, name: str, args: list[str], logdir: Path) -> None:
-        self.log_path = logdir / f"{name}.log"
-        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
-                   PYTHONUNBUFFERED="1")
-        with self.log_path.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", *args], cwd=REPO_ROOT, env=env,
-                stdout=log, stderr=subprocess.STDOUT,
-            )
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=10)
-
-
-def wait_alive(session: Any, robot_id: str, *, timeout_s: float = 60.0) -> None:
-    """Wait for the liveliness tokens of the bridge and the robot."""
-    want = {keys.robot_key(robot_id, keys.ALIVE_BRIDGE_LEAF),
-            keys.robot_key(robot_id, keys.ALIVE_ROBOT_LEAF)}
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        replies = session.liveliness().get(f"{keys.ROBOTS_PREFIX}/{robot_id}/alive/**",
-                                           timeout=1.0)
-        found = {str(r.ok.key_expr) for r in replies if r.ok is not None}
-        if want <= found:
-            return
-        time.sleep(0.2)
-    raise TimeoutError(f"bridge/robot {robot_id} not alive after {timeout_s} s")
-
-
-def open_client_session(endpoint: str, *, timeout_s: float = 60.0) -> Any:
-    """A zenoh client session of the router at ``endpoint`` (retried while it starts)."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return open_session(ZenohSettings(mode="client", connect=[endpoint]))
-        except Exception:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.5)
-
-
-@pytest.fixture
-def logdir(tmp_path: Path) -> Iterator[Path]:
-    yield tmp_path
-
-
-def test_preference_loop_end_to_end(redis_server: str, logdir: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def test_preference_loop_end_to_end(redis_server: str, tmp_path: Path) -> None:
+    endpoint = loopback_endpoint()
     robot_id = f"e2e-{os.getpid()}"
     eid = f"e2e-{os.getpid()}"
     store = ExperimentStore.from_url(redis_server)
@@ -127,38 +71,34 @@ def test_preference_loop_end_to_end(redis_server: str, logdir: Path) -> None:
 
     cli_done: list[int] = []
     with ExitStack() as stack:
-        worker = WorkerSubprocess(redis_server, logdir / "worker.log").start()
-        stack.callback(worker.stop)
-        bridge = Proc("bridge", ["bridge", "--robot-id", robot_id, "--listen", endpoint],
-                      logdir)
-        stack.callback(bridge.stop)
+        worker = stack.enter_context(WorkerProcess(redis_server, log_path=tmp_path / "worker.log"))
+        stack.enter_context(bridge_process(endpoint, robot_id, log_path=tmp_path / "bridge.log"))
         # the robot (a client of the bridge's router) starts once the router listens
-        session = stack.enter_context(open_client_session(endpoint))
-        robot = Proc("robot", ["sim-robot", "--robot-id", robot_id, "--connect", endpoint,
-                               "--real-time-factor", "0"], logdir)
-        stack.callback(robot.stop)
+        wait_port(endpoint_port(endpoint))
+        session = stack.enter_context(client_session(endpoint))
+        stack.enter_context(sim_robot_process(endpoint, robot_id,
+                                              log_path=tmp_path / "robot.log"))
         wait_alive(session, robot_id)
         worker.wait_ready()
         client = stack.enter_context(ExperimentClient(session, eid))
         operator = stack.enter_context(
             SimulatedOperator(client, utility, random_seed=3, answer=answer))
         t0 = time.monotonic()
-        service = Proc("service", [
+        service = stack.enter_context(gaitpref_process([
             "experiment", "run", "--id", eid, "--redis", redis_server,
             "--broker", redis_server, "--connect", endpoint, "--robot-id", robot_id,
             "--iterations", str(ITERATIONS), "--trial-steps", "8", "--seed", "5",
-        ], logdir)
-        stack.callback(service.stop)
+        ], log_path=tmp_path / "service.log"))
 
         # the operator CLI answers the first prompt from CLI_FROM_ITERATION on
         prompt: ExperimentState | None = None
-        while prompt is None and service.proc.poll() is None:
+        while prompt is None and service.running:
             try:
                 prompt = cli_prompts.get(timeout=1.0)
             except queue.Empty:
                 continue
         if prompt is not None:
-            prefer = [sys.executable, "-m", "services.cli", "prefer", "--experiment", eid,
+            prefer = [sys.executable, "-m", CLI_MODULE, "prefer", "--experiment", eid,
                       "--iteration", str(prompt.iteration), "--connect", endpoint]
             best = max(prompt.judge, key=lambda s: float(utility(
                 next(x.action for x in prompt.slots if x.slot == s))[0]))
@@ -174,7 +114,7 @@ def test_preference_loop_end_to_end(redis_server: str, logdir: Path) -> None:
             assert '"accepted": true' in out.stdout
             cli_done.append(prompt.iteration)
 
-        assert service.proc.wait(timeout=200) == 0, service.log()[-3000:]
+        assert service.wait(timeout_s=200) == 0, service.log()[-3000:]
         elapsed = time.monotonic() - t0
         assert not operator.failures
 
