@@ -59,3 +59,24 @@ def test_bridge_schemas_command_prints_every_key_and_schema() -> None:
     assert {"gaitpref.gait_command", "gaitpref.trial_summary", "gaitpref.error"} <= set(
         data["schemas"]
     )
+
+
+def test_a_refused_trial_exits_failed_with_one_line(tmp_path: Path) -> None:
+    # a bridge that expects another robot model refuses the gait: robot-trial prints the
+    # refusal and exits FAILED (shared.cli.ExitStatus), no traceback
+    endpoint = loopback_endpoint()
+    with ManagedProcess([*CLI, "bridge", "--robot-id", "cli-f", "--listen", endpoint,
+                         "--model-id", "another-model"], log_path=tmp_path / "bridge.log"
+                        ) as bridge:
+        wait_port(endpoint_port(endpoint))
+        trial = subprocess.run(
+            [*CLI, "robot-trial", "--released", "amber_p:19", "--steps", "3", "--robot-id",
+             "cli-f", "--connect", endpoint, "--timeout-s", "30"],
+            cwd=REPO_ROOT, env=ENV, capture_output=True, text=True, timeout=120,
+        )
+        assert trial.returncode == 3, trial.stderr[-2000:]
+        assert json.loads(trial.stdout)["state"] == "refused"
+        err = trial.stderr.strip()
+        assert err.startswith("failed:") and "refused" in err and len(err.splitlines()) == 1
+        bridge.kill(signal.SIGTERM)
+        assert bridge.wait(timeout_s=15) == 0, bridge.log()[-2000:]
