@@ -248,7 +248,9 @@ class GaitSolver:
                 smooth_abs_w=smooth_abs_w,
                 coarse_nodes=None,
             )
-            self.fine._coarse = self._coarse
+            # its cold start: this solver's coarse start, or this mesh itself when it is the
+            # coarse one (n_nodes <= coarse_nodes)
+            self.fine._coarse = self._coarse if self._coarse is not None else self
         self.build_time_s = time.perf_counter() - t0
 
     # ---- public API -----------------------------------------------------------------------
