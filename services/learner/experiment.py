@@ -31,6 +31,7 @@ state and the clock are injected (see :mod:`services.learner.experiment_adapters
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -528,7 +529,9 @@ class ExperimentService:
                         "robot (gaitpref bridge, gaitpref sim-robot), then run the service "
                         "again: it resumes with this trial"
                     )
-                tid = f"{self.experiment_id}-i{cur.iteration}-{t.slot}-a{t.trial_attempts}"
+                # readable prefix, unguessable suffix: no one can address a trial in advance
+                tid = (f"{self.experiment_id}-i{cur.iteration}-{t.slot}-a{t.trial_attempts}-"
+                       f"{secrets.token_hex(8)}")
                 t = self._set_trial(k, trial_id=tid, trial_attempts=t.trial_attempts + 1)
                 self._phase = "running"
                 self._publish(f"iteration {cur.iteration}: running gait {t.slot} ({tid})")
