@@ -105,17 +105,26 @@ def expected_next_batch(rec: ExperimentRecord, pref: Preference) -> list[list[fl
     return [a.tolist() for a in learner.ask()]
 
 
+def service_settings(
+    eid: str, redis_url: str, robot: EmbeddedRobot, **overrides: Any
+) -> ExperimentSettings:
+    """The service of experiment ``eid``: records and workers on ``redis_url``, 6 iterations of
+    5-step trials on ``robot``."""
+    rs = RedisSettings(url=redis_url)
+    return ExperimentSettings(
+        experiment_id=eid, redis=rs, optimizer=OptimizerClientSettings(redis=rs),
+        zenoh=ZenohSettings.client([robot.endpoint]), trial_steps=5, max_iterations=6,
+        **overrides,
+    )
+
+
 def test_preferences_from_an_independent_client(
     redis_server: str, worker: Any, robot: EmbeddedRobot, client: Callable[[str], Any]
 ) -> None:
     eid = f"it-accept-{os.getpid()}"
     store = ExperimentStore.from_url(redis_server)
     operator = client(eid)
-    settings = ExperimentSettings(
-        experiment_id=eid, redis=RedisSettings(url=redis_server),
-        optimizer=OptimizerClientSettings(redis=RedisSettings(url=redis_server)),
-        zenoh={"connect": [robot.endpoint]}, trial_steps=5, max_iterations=6, random_seed=0,
-    )
+    settings = service_settings(eid, redis_server, robot, random_seed=0)
     stop = threading.Event()
     result: dict[str, Any] = {}
 
@@ -243,12 +252,7 @@ def test_presolve_serves_the_next_batch_from_the_cache(
     eid = f"it-presolve-{os.getpid()}"
     store = ExperimentStore.from_url(redis_server)
     operator = client(eid)
-    settings = ExperimentSettings(
-        experiment_id=eid, redis=RedisSettings(url=redis_server),
-        optimizer=OptimizerClientSettings(redis=RedisSettings(url=redis_server)),
-        zenoh={"connect": [robot.endpoint]}, trial_steps=5, max_iterations=6, random_seed=2,
-        presolve_next=True,
-    )
+    settings = service_settings(eid, redis_server, robot, random_seed=2, presolve_next=True)
     gait_id = CelerySolveClient(settings.optimizer).gait_id
     r = redis.Redis.from_url(redis_server)
     stop = threading.Event()
