@@ -24,6 +24,7 @@ torques in q order [N m].
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -96,34 +97,43 @@ def impact_kkt(
     return sol[:n], sol[n:]
 
 
-def io_linearization(
-    y: FloatArray,
-    dy: FloatArray,
-    jy: FloatArray,
-    djy_v: FloatArray,
-    a0: FloatArray,
-    a_u: FloatArray,
-    epsilon: float,
-) -> FloatArray:
+class OutputTerms(NamedTuple):
+    """Virtual-constraint outputs at one state, with what their acceleration needs.
+
+    Attributes:
+        y: ``(ny,)`` outputs [rad]; dy: ``(ny,)`` their rates ``J_y v`` [rad/s].
+        jy: ``(ny, nv)`` output Jacobian ``dy/dq``; djy_v: ``(ny,)`` ``Jdot_y v`` [rad/s^2].
+    """
+
+    y: FloatArray
+    dy: FloatArray
+    jy: FloatArray
+    djy_v: FloatArray
+
+
+class AffineAcceleration(NamedTuple):
+    """Constrained accelerations as an affine map of the torque: ``a = a0 + a_u u``.
+
+    Attributes:
+        a0: ``(nv,)`` accelerations at zero torque; a_u: ``(nv, nu)`` their torque map.
+    """
+
+    a0: FloatArray
+    a_u: FloatArray
+
+
+def io_linearization(out: OutputTerms, acc: AffineAcceleration, epsilon: float) -> FloatArray:
     """Exact input-output linearizing torque ``u`` ``(nu,)`` [N m]: ``ydd = -2 eps yd - eps^2 y``.
 
-    Args:
-        y: ``(ny,)`` outputs [rad]; dy: ``(ny,)`` their rates [rad/s].
-        jy: ``(ny, nv)`` output Jacobian ``dy/dq``; djy_v: ``(ny,)`` ``Jdot_y v`` [rad/s^2].
-        a0: ``(nv,)`` accelerations at zero torque; a_u: ``(nv, nu)`` their torque map.
-        epsilon: convergence rate [1/s].
+    ``epsilon`` is the convergence rate [1/s].
     """
-    rhs = -2.0 * epsilon * dy - epsilon**2 * y - jy @ a0 - djy_v
-    return solve(jy @ a_u, rhs)
+    rhs = -2.0 * epsilon * out.dy - epsilon**2 * out.y - out.jy @ acc.a0 - out.djy_v
+    return solve(out.jy @ acc.a_u, rhs)
 
 
 def pd_feedforward(
-    y: FloatArray,
-    dy: FloatArray,
-    jy: FloatArray,
-    djy_v: FloatArray,
-    a0: FloatArray,
-    a_u: FloatArray,
+    out: OutputTerms,
+    acc: AffineAcceleration,
     joint_of_output: list[int],
     *,
     kp: float,
@@ -133,18 +143,20 @@ def pd_feedforward(
     """Joint PD on the outputs plus (optionally) the torque that holds ``ydd = 0`` on the model.
 
     Args:
-        y, dy, jy, djy_v, a0, a_u: as in :func:`io_linearization`.
+        out: the outputs; acc: the constrained accelerations.
         joint_of_output: the actuator index (0..nu-1) each output row drives.
         kp: proportional gain [N m/rad]; kd: derivative gain [N m s/rad].
         feedforward: add the model feed-forward.
     """
-    u = solve(jy @ a_u, -jy @ a0 - djy_v) if feedforward else np.zeros(NU)
+    u = solve(out.jy @ acc.a_u, -out.jy @ acc.a0 - out.djy_v) if feedforward else np.zeros(NU)
     for i, j in enumerate(joint_of_output):
-        u[j] += -kp * y[i] - kd * dy[i]
+        u[j] += -kp * out.y[i] - kd * out.dy[i]
     return u
 
 
 __all__ = [
+    "AffineAcceleration",
+    "OutputTerms",
     "actuation_matrix",
     "hip_height_m",
     "impact_kkt",

@@ -356,12 +356,13 @@ class AmberSim:
     ) -> FloatArray:
         assert self._gait is not None
         g = self._gait
+        out, acc = rn.OutputTerms(y, dy, Jy, dJv), rn.AffineAcceleration(a0, Au)
         if g.mode == "io_linearization":
-            u = rn.io_linearization(y, dy, Jy, dJv, a0, Au, g.epsilon)
+            u = rn.io_linearization(out, acc, g.epsilon)
         else:
             actuator = [ACTUATED.index(qi) for qi in self._maps[stance][0]]
             u = rn.pd_feedforward(
-                y, dy, Jy, dJv, a0, Au, actuator, kp=g.kp, kd=g.kd, feedforward=g.feedforward
+                out, acc, actuator, kp=g.kp, kd=g.kd, feedforward=g.feedforward
             )
         return np.minimum(np.maximum(u, -self.u_max), self.u_max)
 

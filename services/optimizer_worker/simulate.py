@@ -312,7 +312,11 @@ class BezierController:
         dy = v[act] - yd1 * dtau
         h_map = -np.outer(yd1, self._c_scaled)
         h_map[:, act] += np.eye(NU)
-        u = rn.io_linearization(y, dy, h_map, -yd2 * dtau**2, a0, a_u, self.epsilon)
+        u = rn.io_linearization(
+            rn.OutputTerms(y, dy, h_map, -yd2 * dtau**2),
+            rn.AffineAcceleration(a0, a_u),
+            self.epsilon,
+        )
         if self.torque_limit_nm is not None:
             u = np.clip(u, -self.torque_limit_nm, self.torque_limit_nm)
         return u, a0 + a_u @ u, lam0 + l_u @ u

@@ -220,7 +220,7 @@ def check_constraints(
             _abs(terms.mass @ a + terms.bias - bp.selection @ u - terms.jac.T @ lam),
         )
         put("stance toe acceleration [m/s^2]", _abs(terms.jac @ a + terms.jdot_v))
-        tau = (float(c @ q) - th_p) / dth
+        tau = bezier.phase(q, c, th_p, th_m)
         dtau = float(c @ v) / dth
         ddtau = float(c @ a) / dth
         y = q[act] - bezier.evaluate(alpha, tau)
@@ -282,10 +282,9 @@ def check_constraints(
         put("swing toe height interior [m]", _below(swing_z[1:-1], 0.0))
     put("stance toe at origin, first point [m]", _abs(stance_pos[0]))
     put("stance toe at rest, first point [m/s]", _abs(bp.terms(qs[0], vs[0]).jac @ vs[0]))
-    y0 = qs[0, act] - bezier.evaluate(alpha, (float(c @ qs[0]) - th_p) / dth)
-    dy0 = vs[0, act] - bezier.evaluate_d1(alpha, (float(c @ qs[0]) - th_p) / dth) * (
-        float(c @ vs[0]) / dth
-    )
+    tau0 = bezier.phase(qs[0], c, th_p, th_m)
+    y0 = qs[0, act] - bezier.evaluate(alpha, tau0)
+    dy0 = vs[0, act] - bezier.evaluate_d1(alpha, tau0) * (float(c @ vs[0]) / dth)
     put("outputs y at first point [rad]", _abs(y0))
     put("output rates yd at first point [rad/s]", _abs(dy0))
     put("theta_plus = c q_0 [m]", abs(float(c @ qs[0]) - th_p))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -173,7 +173,7 @@ class BezierGaitFields(BaseModel):
         """Names of the gait fields (to copy a gait between schemas without listing them)."""
         return set(BezierGaitFields.model_fields)
 
-    def gait_fields(self) -> dict[str, object]:
+    def gait_fields(self) -> dict[str, Any]:
         """The gait fields of this message as a dict (JSON-ready)."""
         return self.model_dump(include=self.gait_field_names())
 
