@@ -41,12 +41,20 @@ x-gaitpref: &gaitpref
 
 # Health checks are Python processes (a zenoh session, a Celery ping): every 10 s, so that a
 # small host is not kept busy by them; depends_on waits for them.
-x-redis-env: &redis-env
+# Redis databases: 0 broker and results, 1 gait cache, 2 experiment records.
+x-worker-env: &worker-env
   GAITPREF_PROFILE: deployed
   GAITPREF_REDIS_PASSWORD_FILE: /run/secrets/redis_password
   GAITPREF_BROKER_URL: redis://redis:6379/0
   GAITPREF_CACHE_URL: redis://redis:6379/1
+
+x-experiment-env: &experiment-env
   GAITPREF_EXPERIMENT_REDIS__URL: redis://redis:6379/2
+  GAITPREF_EXPERIMENT_REDIS__PASSWORD_FILE: /run/secrets/redis_password
+  GAITPREF_EXPERIMENT_OPTIMIZER__PROFILE: deployed
+  GAITPREF_EXPERIMENT_OPTIMIZER__REDIS__URL: redis://redis:6379/0
+  GAITPREF_EXPERIMENT_OPTIMIZER__REDIS__PASSWORD_FILE: /run/secrets/redis_password
+  GAITPREF_EXPERIMENT_OPTIMIZER__CACHE_URL: redis://redis:6379/1
 
 services:
   redis:
@@ -91,8 +99,12 @@ services:
     # cores). Scale out with --scale or on other machines with the same broker (README).
     command: ["worker"]
     environment:
-      <<: *redis-env
+      <<: *worker-env
       GAITPREF_CONCURRENCY:
+      # the solve time chain (services/optimizer_worker/settings.py), for slow or busy hosts
+      GAITPREF_SOLVE_TIME_LIMIT_S:
+      GAITPREF_VISIBILITY_TIMEOUT_S:
+      GAITPREF_RECOVERY_BUDGET_S:
     stop_grace_period: 60s
     depends_on:
       redis:
@@ -144,7 +156,7 @@ services:
               "--connect", "tcp/router:7447", "--robot-id", "${ROBOT_ID:-amber3m-sim}"]
     restart: on-failure
     environment:
-      <<: *redis-env
+      <<: *experiment-env
       GAITPREF_EXPERIMENT_PRESOLVE_NEXT: ${GAITPREF_EXPERIMENT_PRESOLVE_NEXT:-true}
       GAITPREF_EXPERIMENT_MAX_ITERATIONS:
       GAITPREF_EXPERIMENT_TRIAL_STEPS:
@@ -168,7 +180,7 @@ services:
     profiles: ["tools"]
     restart: "no"
     environment:
-      <<: *redis-env
+      <<: *experiment-env
     depends_on:
       router:
         condition: service_healthy

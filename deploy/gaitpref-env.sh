@@ -15,17 +15,4 @@ for var in $(env | sed -n 's/^\(GAITPREF_[A-Z0-9_]*\)_FILE=.*/\1/p'); do
   export "$var=$value"
   unset "${var}_FILE"
 done
-# Until every Redis client takes GAITPREF_REDIS_PASSWORD (issue 8, RedisSettings), the
-# experiment store gets it in its URL, in the environment only.
-if [ -n "${GAITPREF_REDIS_PASSWORD:-}" ] && [ -n "${GAITPREF_EXPERIMENT_REDIS_URL:-}" ]; then
-  case "$GAITPREF_EXPERIMENT_REDIS_URL" in
-    redis://*@*|rediss://*@*) ;;
-    redis://*|rediss://*)
-      scheme="${GAITPREF_EXPERIMENT_REDIS_URL%%://*}"
-      rest="${GAITPREF_EXPERIMENT_REDIS_URL#*://}"
-      pw="$(python3 -c 'import os, urllib.parse; print(urllib.parse.quote(os.environ["GAITPREF_REDIS_PASSWORD"], safe=""))')"
-      export GAITPREF_EXPERIMENT_REDIS_URL="$scheme://:$pw@$rest"
-      ;;
-  esac
-fi
 exec "$@"

@@ -27,6 +27,9 @@ export EXPERIMENT_ID="smoke-$(date +%s)"
 export ROBOT_ID="amber3m-smoke"
 export SIM_REAL_TIME_FACTOR=0
 export GAITPREF_CONCURRENCY=1
+# Room for a solve on a busy CI host (12 s by default); the chain solve < task limit (+8 s) <
+# visibility timeout (the redelivery of the killed worker's task) <= recovery budget.
+export GAITPREF_SOLVE_TIME_LIMIT_S=60 GAITPREF_VISIBILITY_TIMEOUT_S=75 GAITPREF_RECOVERY_BUDGET_S=80
 export GAITPREF_EXPERIMENT_MAX_ITERATIONS=3
 export GAITPREF_EXPERIMENT_TRIAL_STEPS=10
 export GAITPREF_EXPERIMENT_PRESOLVE_NEXT=false   # only the solves each iteration needs
@@ -149,6 +152,10 @@ kill_worker_mid_solve() {
 # Answer the prompt of iteration $1 with `gaitpref prefer` in a one-off operator container.
 prefer_iteration() {
   local i="$1" out rc
+  if [ "$(docker inspect -f '{{.State.Running}}' "$(compose ps -q learner)")" != true ]; then
+    log "the experiment service has ended: no prompt for iteration $i (the record tells why)"
+    return 0
+  fi
   out="$(compose run --rm -T --no-deps operator prefer --experiment "$EXPERIMENT_ID" \
     --iteration "$i" --winner A --operator smoke --reason "compose smoke" \
     --connect tcp/router:7447 --wait-s 400 --timeout-s 30 2>&1)"
@@ -194,10 +201,14 @@ for it in record["iterations"]:
         if t["solve_status"] != "solved":
             problems.append(f"iteration {it['iteration']} slot {t['slot']}: solve "
                             f"{t['solve_status']} ({t.get('solve_message', '')})")
+answered = [it["iteration"] for it in record["iterations"] if it.get("preference")]
+if not answered:
+    problems.append("no iteration was answered by the operator container")
 for p in problems:
     print("record:", p, file=sys.stderr)
-print(f"record: {record['status']}, {len(told)} iterations told, "
-      f"{sum(len(it['trials']) for it in record['iterations'])} gaits solved", file=sys.stderr)
+print(f"record: {record['status']}, {len(told)} iterations told, iterations {answered} "
+      f"answered by the operator container, "
+      f"{sum(len(it['trials']) for it in record['iterations'])} gaits", file=sys.stderr)
 sys.exit(1 if problems else 0)
 EOF
 }
