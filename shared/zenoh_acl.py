@@ -18,7 +18,8 @@ are roles:
 Everything else is denied (``default_permission: deny``): a session of any other user may only
 observe, and a session without valid credentials is refused by the router before any message.
 Every authenticated session may observe: subscribe, query, watch liveliness, and receive what
-is delivered under ``gaitpref/**``.
+is delivered under ``gaitpref/**`` (messages and the declarations of subscribers and
+queryables, without which a publisher stops sending).
 
 zenoh checks every message twice at the router, on *ingress* from the sender and on *egress*
 to each receiver, and both must be allowed; a rule applies when one of its key expressions
@@ -156,7 +157,11 @@ def access_control(policy: AccessPolicy) -> dict[str, Any]:
         _rule("observe-requests", ["ingress"],
               ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query",
                "query"], [everything]),
-        _rule("observe-deliveries", ["egress"], ["put", "reply", "liveliness_token"],
+        # Declarations reach other sessions too: a client's publisher sends only while the
+        # router has declared it a matching subscriber (write-side filtering), so without
+        # these every publisher goes quiet once its interest is answered.
+        _rule("observe-deliveries", ["egress"],
+              ["put", "reply", "liveliness_token", "declare_subscriber", "declare_queryable"],
               [everything]),
     ]
     policies: list[dict[str, Any]] = [

@@ -15,6 +15,14 @@ against the router within ``timeout_s`` (the router's check) and, with ``--alive
 controller's checks); with ``--experiment ID``, an answer of that experiment's state queryable
 (the experiment service's check).
 
+Locked down (:mod:`shared.zenoh_acl`): ``users_file`` (``GAITPREF_ROUTER_USERS_FILE``, a
+secret file of ``user:password`` lines) makes every session authenticate, and ``access``
+(``GAITPREF_ROUTER_ACCESS='{"operators": {"alice": ["amber-2026-01"]}}'``) loads the access
+control built from the project's key expressions; TLS comes from the zenoh settings
+(``GAITPREF_ROUTER_ZENOH__TLS_CERTIFICATE_PATH``, ...). ``--check`` authenticates with
+``GAITPREF_CHECK_ZENOH__USERNAME`` and ``GAITPREF_CHECK_ZENOH__PASSWORD_FILE`` (and TLS with
+``GAITPREF_CHECK_ZENOH__TLS_ROOT_CA_PATH``) when they are set.
+
 Environment: ``GAITPREF_ROUTER_*``, nested with ``__``, e.g.
 ``GAITPREF_ROUTER_ZENOH__LISTEN='["tcp/0.0.0.0:7447"]'``, ``GAITPREF_ROUTER_CONFIG_PATH``.
 """
@@ -29,11 +37,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Literal, cast
 
 import typer
-from pydantic import ValidationError
+from pydantic import model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from shared import keys
-from shared.errors import GaitprefError, InputError, ServiceUnavailableError
+from shared.cli import build_settings
+from shared.errors import InputError, ServiceUnavailableError
+from shared.zenoh_acl import AccessPolicy
 from shared.zenoh_settings import DEFAULT_ENDPOINT, ZenohSettings, service_defaults
 
 if TYPE_CHECKING:
@@ -55,10 +65,38 @@ class RouterSettings(BaseSettings):
     zenoh: Annotated[ZenohSettings, service_defaults(_ROUTER_DEFAULT)] = _ROUTER_DEFAULT
     #: A zenoh JSON5 configuration file applied first (ACL, authentication, TLS); ``None`` = none.
     config_path: Path | None = None
+    #: The user/password dictionary (a secret file, one ``user:password`` a line): every session
+    #: must authenticate with one of its users. ``None`` = no authentication (development).
+    users_file: Path | None = None
+    #: Who may publish what (:func:`shared.zenoh_acl.access_control`); needs ``users_file``.
+    access: AccessPolicy | None = None
+
+    @model_validator(mode="after")
+    def _check_security(self) -> RouterSettings:
+        if self.access is not None and self.users_file is None:
+            raise ValueError(
+                "access without users_file: the access control tells roles apart by their "
+                "authenticated user names. Fix: set users_file (GAITPREF_ROUTER_USERS_FILE)"
+            )
+        return self
+
+
+class CheckSettings(BaseSettings):
+    """How ``gaitpref router --check`` authenticates (``GAITPREF_CHECK_ZENOH__USERNAME``,
+    ``..._PASSWORD_FILE``, ``..._TLS_ROOT_CA_PATH``); its endpoints come from ``--connect``."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="GAITPREF_CHECK_", env_nested_delimiter="__", extra="forbid", frozen=True
+    )
+
+    zenoh: Annotated[ZenohSettings, service_defaults(ZenohSettings.client())] = (
+        ZenohSettings.client()
+    )
 
 
 def router_config(settings: RouterSettings) -> zenoh.Config:
-    """The router's :class:`zenoh.Config`: ``config_path`` if given, then the zenoh settings.
+    """The router's :class:`zenoh.Config`: ``config_path`` if given, completed by the zenoh
+    settings (:func:`shared.transport.zenoh_config`: mode, endpoints, scouting, TLS).
 
     Raises:
         InputError: a mode other than router, no listen endpoint, or an unreadable config file.
@@ -79,10 +117,15 @@ def router_config(settings: RouterSettings) -> zenoh.Config:
         except Exception as exc:  # zenoh raises its own ZError for missing or malformed files
             raise InputError("config_path", f"{settings.config_path}: {exc}",
                              "pass a readable zenoh JSON5 configuration file") from None
-    cfg.insert_json5("mode", json.dumps(zs.mode))
-    cfg.insert_json5("listen/endpoints", json.dumps(zs.listen))
-    cfg.insert_json5("connect/endpoints", json.dumps(zs.connect))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(zs.multicast_scouting))
+    from shared.transport import zenoh_config
+    from shared.zenoh_acl import secure_router_config
+
+    zenoh_config(zs, base=cfg)
+    if settings.users_file is not None:
+        users = secure_router_config(cfg, users_file=settings.users_file,
+                                     policy=settings.access)
+        log.info("router: %d users; access control %s", len(users),
+                 "on (deny by default)" if settings.access is not None else "off")
     return cfg
 
 
@@ -108,6 +151,7 @@ def check(
     robot_id: str = "amber3m-sim",
     experiment: str | None = None,
     timeout_s: float = 3.0,
+    client: ZenohSettings | None = None,
 ) -> str:
     """Open a client session against the router and, if asked, find a liveliness token.
 
@@ -117,6 +161,8 @@ def check(
         robot_id: the robot of ``alive``.
         experiment: also require an answer of this experiment service's state queryable.
         timeout_s: bound of the connection and of the liveliness query [s].
+        client: credentials and TLS of the check's session (its endpoints are ``connect``);
+            ``None`` = an anonymous session, which a locked-down router refuses.
 
     Returns:
         What was found, one line.
@@ -126,12 +172,11 @@ def check(
     """
     import zenoh
 
-    zs = ZenohSettings.client(connect)
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(zs.mode))
-    cfg.insert_json5("connect/endpoints", json.dumps(zs.connect))
+    from shared.transport import zenoh_config
+
+    base = client or ZenohSettings.client(connect)
+    cfg = zenoh_config(base.model_copy(update={"connect": connect}))
     cfg.insert_json5("connect/timeout_ms", json.dumps(int(timeout_s * 1000)))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(False))
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as exc:
@@ -196,19 +241,15 @@ def router(
             raise InputError("--alive", f"is {alive!r}", "pass bridge or robot")
         typer.echo(check(connect=connect or [DEFAULT_ENDPOINT],
                          alive=cast(Literal["bridge", "robot"] | None, alive),
-                         robot_id=robot_id, experiment=experiment, timeout_s=timeout_s))
+                         robot_id=robot_id, experiment=experiment, timeout_s=timeout_s,
+                         client=build_settings(CheckSettings, {}).zenoh))
         return
     overrides: dict[str, object] = {}
     if listen:
         overrides["zenoh"] = {"listen": listen}
     if config_path is not None:
         overrides["config_path"] = config_path
-    try:
-        settings = RouterSettings(**overrides)  # type: ignore[arg-type]
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err.get("loc", ())) or "settings"
-        raise InputError(field, str(err.get("msg")), "see gaitpref router --help") from None
+    settings = build_settings(RouterSettings, overrides)
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     run(settings=settings)
@@ -221,20 +262,13 @@ def register(app: typer.Typer) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.local.router [--check ...]``: the command alone, without the CLI's
-    other commands to import (health checks run often); 0 = success, 1 = error, 2 = usage."""
-    import click
+    other commands to import (health checks run often); the project's one error boundary
+    (:class:`shared.cli.ExitStatus`: 0 = success, 2 = usage, 4 = router unavailable, ...)."""
+    from shared.cli import run_app
 
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     app.command()(router)
-    try:
-        app(args=argv, standalone_mode=False)
-    except GaitprefError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except click.ClickException as exc:
-        exc.show(file=sys.stderr)
-        return 2
-    return 0
+    return int(run_app(app, argv))
 
 
 if __name__ == "__main__":

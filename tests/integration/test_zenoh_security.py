@@ -1,9 +1,9 @@
 """zenoh locked down, with real zenoh routers on loopback: user/password authentication on every
 session, the router's access control (shared/zenoh_acl.py), TLS.
 
-The router is configured as ``gaitpref router`` configures it (``shared.transport.zenoh_config``
-then ``shared.zenoh_acl.secure_router_config``); every client authenticates with a password
-file, as the services do.
+The router is ``gaitpref router``'s configuration (``RouterSettings`` with ``users_file`` and
+``access``, :func:`services.local.router.router_config`), in this process or as the command;
+every client authenticates with a password file, as the services do.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,11 +19,12 @@ from typing import Any
 import pytest
 from pydantic import SecretStr
 
-from services.local.harness import free_port, make_tls_files
+from services.local.harness import free_port, gaitpref_process, make_tls_files, wait_port
+from services.local.router import RouterSettings, check, router_config
 from shared import keys
 from shared.errors import ServiceUnavailableError
-from shared.transport import open_session, zenoh_config
-from shared.zenoh_acl import AccessPolicy, secure_router_config
+from shared.transport import open_session
+from shared.zenoh_acl import AccessPolicy
 from shared.zenoh_settings import ZenohSettings
 
 pytestmark = pytest.mark.integration
@@ -88,11 +89,11 @@ def secure_router(workdir: Path, *, tls: bool = False,
                       "tls_private_key_path": files.key_path}
         client_tls = {"tls_root_ca_path": files.ca_path}
     endpoint = f"{scheme}/127.0.0.1:{free_port()}"
-    cfg = zenoh_config(ZenohSettings(mode="router", listen=[endpoint], **router_tls))
-    secure_router_config(cfg, users_file=users_file, policy=policy)
+    settings = RouterSettings(zenoh=ZenohSettings(mode="router", listen=[endpoint], **router_tls),
+                              users_file=users_file, access=policy)
     import zenoh
 
-    with zenoh.open(cfg):
+    with zenoh.open(router_config(settings)):
         yield SecureRouter(endpoint=endpoint, secrets=secrets, tls=client_tls)
 
 
@@ -239,6 +240,9 @@ def test_a_declared_publisher_is_filtered_too(sessions: dict[str, Any], inbox: I
     denied = sessions["operator-alice"].declare_publisher(key)
     allowed = sessions["learner"].declare_publisher(key)
     try:
+        # not at once: a client's publisher sends only to subscribers the router declared to
+        # it, so the ACL must let those declarations through (or every publisher goes quiet)
+        time.sleep(1.0)
         denied.put("start from alice")
         allowed.put("start from learner")
         assert inbox.wait((key, "start from learner"))
@@ -309,3 +313,73 @@ def test_tls_router_authenticates_over_tls_only(tmp_path: Path) -> None:
         with pytest.raises(ServiceUnavailableError):
             open_session(ZenohSettings(mode="client", connect=[plain], username="learner",
                                        password_file=r.secrets / "learner"))
+
+
+# ---- the locked-down deployment: gaitpref router, and the bridge as one of its clients -----
+
+def test_router_settings_refuse_an_acl_without_authentication(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="users_file"):
+        RouterSettings(access=POLICY)
+
+
+def test_gaitpref_router_command_authenticates_and_filters(tmp_path: Path) -> None:
+    users_file, secrets = _write_users(tmp_path)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {"GAITPREF_ROUTER_USERS_FILE": str(users_file),
+           "GAITPREF_ROUTER_ACCESS": POLICY.model_dump_json()}
+    with gaitpref_process(["router", "--listen", endpoint], env=env,
+                          log_path=tmp_path / "router.log"):
+        wait_port(port)
+        with pytest.raises(ServiceUnavailableError, match="no zenoh router"):
+            check(connect=[endpoint], timeout_s=2.0)  # anonymous: refused
+        monitor = ZenohSettings(mode="client", connect=[endpoint], username="monitor",
+                                password_file=secrets / "monitor")
+        assert check(connect=[endpoint], client=monitor).startswith("router ")
+        r = SecureRouter(endpoint=endpoint, secrets=secrets)
+        with open_session(r.client("monitor")) as watch, \
+                open_session(r.client("operator-alice")) as alice, \
+                open_session(r.client("learner")) as learner:
+            box = Inbox(watch)
+            time.sleep(0.3)
+            alice.put(_rk(keys.GAIT_LEAF), "gait from alice")
+            learner.put(_rk(keys.GAIT_LEAF), "gait from learner")
+            assert box.wait((_rk(keys.GAIT_LEAF), "gait from learner"))
+            time.sleep(QUIET_S)
+            assert (_rk(keys.GAIT_LEAF), "gait from alice") not in box.got
+            box.close()
+
+
+def test_a_trial_runs_through_the_locked_down_router(tmp_path: Path) -> None:
+    """The bridge, the simulated robot and the learner, each a client with its own user, run a
+    trial through the authenticating, filtering router; an operator's gait never reaches the
+    bridge."""
+    from services.robot_bridge.bridge import Bridge
+    from services.robot_bridge.gaits import command_from_released
+    from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
+    from services.robot_bridge.sim_robot import SimRobot
+    from shared import released_gaits
+    from shared.robot_client import RobotClient
+    from shared.schemas.bridge import TrialSummary
+
+    with secure_router(tmp_path) as r, ExitStack() as stack:
+        bs = BridgeSettings(robot_id=ROBOT, zenoh=r.client("bridge"))
+        rs = SimRobotSettings(robot_id=ROBOT, zenoh=r.client("robot"))
+        stack.enter_context(Bridge(stack.enter_context(open_session(bs.zenoh)), bs))
+        stack.enter_context(SimRobot(stack.enter_context(open_session(rs.zenoh)), rs))
+        learner = stack.enter_context(RobotClient(
+            stack.enter_context(open_session(r.client("learner"))), ROBOT))
+        assert "alive" in check(connect=[r.endpoint], alive="robot", robot_id=ROBOT,
+                                client=r.client("monitor"), timeout_s=10.0)
+        a_star = released_gaits.entry("amber_p", 19)
+        summary = learner.run_trial(command_from_released(a_star, trial_id="sec-1", n_steps=3),
+                                    timeout_s=120.0)
+        assert isinstance(summary, TrialSummary) and summary.walked, summary
+        assert summary.steps_taken >= 3
+        # an operator cannot drive the robot: its gait is dropped by the router, never refused
+        alice = stack.enter_context(RobotClient(
+            stack.enter_context(open_session(r.client("operator-alice"))), ROBOT))
+        alice.send_gait(command_from_released(a_star, trial_id="sec-alice", n_steps=3))
+        time.sleep(1.0)
+        assert not any(s.trial_id == "sec-alice" for s in learner.states)
+        assert not any(s.trial_id == "sec-alice" for s in alice.states)

@@ -79,7 +79,8 @@ def test_every_authenticated_session_may_observe() -> None:
     for message in ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query",
                     "query"):
         assert _allowed(acl, "authenticated", "ingress", message) == {"gaitpref/**"}
-    for message in ("put", "reply", "liveliness_token"):
+    for message in ("put", "reply", "liveliness_token", "declare_subscriber",
+                    "declare_queryable"):
         assert _allowed(acl, "authenticated", "egress", message) == {"gaitpref/**"}
     assert _allowed(acl, "authenticated", "ingress", "put") == set()
 
