@@ -59,7 +59,8 @@ class RobotClient(JsonInbox):
         s, k = self.session, self.key
         self._pub_gait = reliable_publisher(s, k[keys.GAIT_LEAF], command=True)
         self._pub_ctl = reliable_publisher(s, k[keys.CONTROL_LEAF], urgent=True)
-        self._entities += [self._pub_gait, self._pub_ctl]
+        self._pub_estop = reliable_publisher(s, k[keys.ESTOP_LEAF], urgent=True)
+        self._entities += [self._pub_gait, self._pub_ctl, self._pub_estop]
         self._subscribe(k[keys.TRIAL_STATE_LEAF], TrialState, self.states,
                         accept=lambda m: m.trial_id in self.sent)
         self._subscribe(k[keys.TRIAL_SUMMARY_LEAF], TrialSummary, self.summaries,
@@ -98,6 +99,12 @@ class RobotClient(JsonInbox):
                                      "send its gait first (send_gait or run_trial)")
                 self.started.add(trial_id)
         self._pub_ctl.put(msg.model_dump_json())
+
+    def estop(self, reason: str = "") -> None:
+        """Publish an emergency stop on ``estop``, the key every operator may use (whatever
+        trial runs; ``control`` is the learner's alone)."""
+        msg = TrialControl(command="estop", reason=reason, sent_at_unix_s=time.time())
+        self._pub_estop.put(msg.model_dump_json())
 
     def put_raw(self, leaf: str, payload: bytes) -> None:
         """Publish raw bytes on one of the robot's keys (for protocol tests)."""

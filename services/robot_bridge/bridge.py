@@ -6,7 +6,8 @@ Safety:
 * a gait for a model id other than the robot's is refused (``trial/state`` ``refused`` with the
   reason, and an ``errors`` report); the robot's model id comes from the settings or from the
   robot itself (``robot/info``, ``robot/status``);
-* ``estop`` on ``control`` is relayed at once (real-time priority, express) whatever the state;
+* ``estop`` on ``control`` or on ``estop`` (the key operators may publish on; any other command
+  there is refused) is relayed at once (real-time priority, express) whatever the state;
 * a watchdog aborts a running trial (emergency stop to the robot, summary with outcome
   ``watchdog``) when telemetry stops for longer than ``watchdog_timeout_s``, when the first frame
   does not come within ``start_timeout_s`` or when the robot's liveliness token disappears;
@@ -142,6 +143,7 @@ class Bridge:
         handlers = {
             keys.GAIT_LEAF: self._on_gait,
             keys.CONTROL_LEAF: self._on_control,
+            keys.ESTOP_LEAF: self._on_estop,
             keys.ROBOT_TELEMETRY_LEAF: self._on_telemetry,
             keys.ROBOT_STATUS_LEAF: self._on_status,
         }
@@ -295,6 +297,21 @@ class Bridge:
                     return
                 trial.started_at = self.clock()
         self._pub_robot_ctl.put(payload)
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        """``estop``: the emergency stop of the learner or an operator (the router's ACL lets
+        operators publish here, never on ``control``); any other command is refused."""
+        payload = _payload(sample)
+        try:
+            ctl = parse_json(TrialControl, payload)
+        except ValueError:
+            ctl = None  # malformed: _on_control relays it if it asks for an estop, and reports
+        if ctl is not None and ctl.command != "estop":
+            self._reject(str(sample.key_expr),
+                         f"command {ctl.command!r} on estop: only estop is accepted here (start "
+                         "and stop go on control)", payload, ctl.trial_id)
+            return
+        self._on_control(sample)
 
     # ---- robot side ------------------------------------------------------------------------
     def _on_telemetry(self, sample: zenoh.Sample) -> None:

@@ -19,11 +19,13 @@ from shared.schemas.bridge import JSON_SCHEMAS
 KEY_PAYLOADS: dict[str, str] = {
     keys.GAIT_LEAF: "gaitpref.gait_command",
     keys.CONTROL_LEAF: "gaitpref.trial_control",
+    keys.ESTOP_LEAF: "gaitpref.trial_control (command estop only)",
     keys.TRIAL_STATE_LEAF: "gaitpref.trial_state",
     keys.TRIAL_SUMMARY_LEAF: "gaitpref.trial_summary",
     keys.ERRORS_LEAF: "gaitpref.error",
     keys.ROBOT_GAIT_LEAF: "gaitpref.gait_command",
     keys.ROBOT_CONTROL_LEAF: "gaitpref.trial_control",
+    keys.ROBOT_HEARTBEAT_LEAF: "gaitpref.bridge_heartbeat",
     keys.ROBOT_TELEMETRY_LEAF: "gaitpref.telemetry/1 (binary, see shared/schemas/bridge.py)",
     keys.ROBOT_STATUS_LEAF: "gaitpref.robot_status",
     keys.ROBOT_INFO_LEAF: "gaitpref.robot_info (queryable reply)",

@@ -354,6 +354,7 @@ def test_malformed_messages_on_every_key_are_rejected_and_the_bridge_survives(
         junk: dict[str, list[bytes]] = {
             keys.GAIT_LEAF: [b"not json", b'{"schema_name": "gaitpref.gait_command"}'],
             keys.CONTROL_LEAF: [b"\xff\xfe", b'{"command": "dance"}'],
+            keys.ESTOP_LEAF: [b"{", b'{"command": "start"}'],  # only estop on estop
             keys.ROBOT_TELEMETRY_LEAF: [b"GPTM\x01", encode_telemetry_garbage()],
             keys.ROBOT_STATUS_LEAF: [b"[]", b'{"schema_name": "gaitpref.robot_status"}'],
             keys.ROBOT_GAIT_LEAF: [b"{", b'{"trial_id": 5}'],

@@ -352,8 +352,8 @@ def test_gaitpref_router_command_authenticates_and_filters(tmp_path: Path) -> No
 
 def test_a_trial_runs_through_the_locked_down_router(tmp_path: Path) -> None:
     """The bridge, the simulated robot and the learner, each a client with its own user, run a
-    trial through the authenticating, filtering router; an operator's gait never reaches the
-    bridge."""
+    trial through the authenticating, filtering router; an operator's gait and trial control
+    never reach the bridge, its emergency stop does."""
     from services.robot_bridge.bridge import Bridge
     from services.robot_bridge.gaits import command_from_released
     from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
@@ -383,3 +383,14 @@ def test_a_trial_runs_through_the_locked_down_router(tmp_path: Path) -> None:
         time.sleep(1.0)
         assert not any(s.trial_id == "sec-alice" for s in learner.states)
         assert not any(s.trial_id == "sec-alice" for s in alice.states)
+        # ... but may stop one: its estop (on the estop key) ends the learner's running trial
+        learner.send_gait(command_from_released(a_star, trial_id="sec-2", n_steps=2000))
+        learner.wait_state("sec-2", "accepted")
+        learner.control("start", "sec-2")
+        learner.wait_state("sec-2", "running")
+        alice.control("stop", "sec-2")  # trial control is the learner's: dropped by the router
+        time.sleep(1.0)
+        assert not any(s.trial_id == "sec-2" for s in learner.summaries)  # still walking
+        alice.estop("operator alice pressed the button")
+        summary = learner.wait_summary("sec-2", timeout_s=10.0)
+        assert summary.outcome == "estopped" and summary.steps_taken < 2000
