@@ -100,7 +100,9 @@ EXPERIMENTS_PREFIX = f"{ZENOH_PREFIX}/experiments"
 
 #: service -> anyone: ``ExperimentState`` (JSON) on every change; also a queryable (current).
 EXPERIMENT_STATE_LEAF = "state"
-#: any client -> service: ``Preference`` (JSON), reliable, BLOCK.
+#: any client -> service: ``Preference`` (JSON), reliable, BLOCK. An operator sends on its own
+#: ``preference/<operator>`` (:func:`preference_key`): the router's ACL lets only the
+#: authenticated ``operator-<operator>`` publish there, so the key names who sent it.
 EXPERIMENT_PREFERENCE_LEAF = "preference"
 #: service -> clients: ``PreferenceAck`` (JSON), one per preference message.
 EXPERIMENT_ACK_LEAF = "ack"
@@ -131,3 +133,23 @@ def experiment_key(experiment_id: str, leaf: str) -> str:
         EXPERIMENTS_PREFIX, "experiment_id", experiment_id, leaf, EXPERIMENT_LEAVES,
         "use letters, digits, '.', '-' or '_' (e.g. 'amber-2026-01')",
     )
+
+
+def preference_key(experiment_id: str, operator: str) -> str:
+    """Key expression ``gaitpref/experiments/<experiment_id>/preference/<operator>``.
+
+    Raises:
+        InputError: if ``experiment_id`` or ``operator`` is not a single plain chunk.
+    """
+    from shared.errors import InputError
+
+    if not operator or any(ch in operator for ch in "/*$?# "):
+        raise InputError("operator", f"{operator!r} is not a single key-expression chunk",
+                         "use letters, digits, '.', '-' or '_' (e.g. 'alice')")
+    return f"{experiment_key(experiment_id, EXPERIMENT_PREFERENCE_LEAF)}/{operator}"
+
+
+def operator_of_preference_key(key_expr: str) -> str | None:
+    """The ``<operator>`` of a :func:`preference_key`, or None for the bare preference key."""
+    head, sep, operator = key_expr.rpartition(f"/{EXPERIMENT_PREFERENCE_LEAF}/")
+    return operator if sep and head.startswith(EXPERIMENTS_PREFIX + "/") and operator else None

@@ -12,8 +12,9 @@ are roles:
   ``robot/gait``, ``robot/control``, ``robot/heartbeat``; the liveliness token ``alive/bridge``;
 * ``robot`` (the robot-side controller, real or simulated): ``robot/telemetry``,
   ``robot/status``, ``errors``, the ``robot/info`` queryable, the token ``alive/robot``;
-* ``operator-<name>``: ``preference`` of the experiments :class:`AccessPolicy` lists for that
-  operator, and ``estop`` of every robot.
+* ``operator-<name>``: ``preference/<name>`` of the experiments :class:`AccessPolicy` lists for
+  that operator (so the key names the authenticated operator, see
+  :func:`shared.keys.preference_key`), and ``estop`` of every robot.
 
 Everything else is denied (``default_permission: deny``): a session of any other user may only
 observe, and a session without valid credentials is refused by the router before any message.
@@ -199,7 +200,9 @@ def access_control(policy: AccessPolicy) -> dict[str, Any]:
     for name, experiment_ids in sorted(policy.operators.items()):
         user = operator_user(name)
         puts = _robot_keys(rids, keys.ESTOP_LEAF)
-        puts += _experiment_keys(experiment_ids, keys.EXPERIMENT_PREFERENCE_LEAF)
+        # its own preference/<name> key only: the service takes the operator from the key
+        puts += [f"{k}/{name}" for k in
+                 _experiment_keys(experiment_ids, keys.EXPERIMENT_PREFERENCE_LEAF)]
         grant(user, _rule(f"{user}-put", ["ingress"], ["put"], puts))
 
     subjects: list[dict[str, Any]] = [{"id": "authenticated"}]  # no property: every session

@@ -110,7 +110,7 @@ class SolveClient(Protocol):
 
 
 class TrialRunner(Protocol):
-    """Runs one gait on the robot (e.g. :class:`services.robot_bridge.client.RobotClient`)."""
+    """Runs one gait on the robot (e.g. :class:`shared.robot_client.RobotClient`)."""
 
     def run_trial(
         self, command: GaitCommand, *, timeout_s: float = 120.0
@@ -561,7 +561,10 @@ class ExperimentService:
 
         Args:
             payload: the message bytes (JSON :class:`Preference`).
-            key_expr: the key it arrived on (for the error report).
+            key_expr: the key it arrived on (for the error report). On an operator's own
+                ``preference/<operator>`` key (:func:`shared.keys.preference_key`) that operator
+                is the preference's ``operator``: a locked-down router lets only the
+                authenticated user ``operator-<operator>`` publish there.
 
         Returns:
             The acknowledgement, and the error report if the message was rejected.
@@ -573,6 +576,14 @@ class ExperimentService:
         try:
             pref = _parse_preference(payload)
             message_id, iteration = pref.message_id, pref.iteration
+            sender = keys.operator_of_preference_key(key_expr)
+            if sender is not None:
+                if pref.operator not in ("", sender):
+                    raise InputError(
+                        "operator", f"is {pref.operator!r}, but the message came from "
+                        f"operator {sender!r} (its key)",
+                        f"leave operator empty or send {sender!r}")
+                pref = pref.model_copy(update={"operator": sender})
             with self._lock:
                 if message_id in self.record.applied_message_ids:
                     return PreferenceAck(

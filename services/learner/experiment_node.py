@@ -61,9 +61,10 @@ class ExperimentNode:
         self._pub_ack = reliable_publisher(s, k[keys.EXPERIMENT_ACK_LEAF], command=True)
         self._pub_err = reliable_publisher(s, k[keys.EXPERIMENT_ERRORS_LEAF])
         self._entities += [self._pub_state, self._pub_ack, self._pub_err]
-        self._entities.append(
-            s.declare_subscriber(k[keys.EXPERIMENT_PREFERENCE_LEAF], self._on_preference)
-        )
+        # the bare key (open deployments) and every operator's own preference/<operator>
+        for pref_key in (k[keys.EXPERIMENT_PREFERENCE_LEAF],
+                         f"{k[keys.EXPERIMENT_PREFERENCE_LEAF]}/*"):
+            self._entities.append(s.declare_subscriber(pref_key, self._on_preference))
         self._entities.append(s.declare_queryable(k[keys.EXPERIMENT_STATE_LEAF], self._on_query))
         self.service._on_state = self.publish_state
         return self
@@ -145,9 +146,13 @@ class ExperimentClient(JsonInbox):
     Args:
         session: an open zenoh session (owned by the caller).
         experiment_id: the experiment.
+        operator: send as this operator, on its own ``preference/<operator>`` key (the one a
+            locked-down router lets the user ``operator-<operator>`` publish on); ``None`` =
+            the bare preference key (open deployments).
     """
 
-    def __init__(self, session: zenoh.Session, experiment_id: str) -> None:
+    def __init__(self, session: zenoh.Session, experiment_id: str, *,
+                 operator: str | None = None) -> None:
         super().__init__(
             session,
             peer=f"experiment {experiment_id}",
@@ -155,8 +160,12 @@ class ExperimentClient(JsonInbox):
             "join the same zenoh router (--connect)",
         )
         self.experiment_id = experiment_id
+        self.operator = operator
         self.key = {leaf: keys.experiment_key(experiment_id, leaf)
                     for leaf in keys.EXPERIMENT_LEAVES}
+        if operator is not None:
+            self.key[keys.EXPERIMENT_PREFERENCE_LEAF] = keys.preference_key(experiment_id,
+                                                                            operator)
         self.states: list[ExperimentState] = []
         self.acks: list[PreferenceAck] = []
         self.errors: list[ExperimentError] = []
@@ -206,7 +215,10 @@ class ExperimentClient(JsonInbox):
         Raises:
             ServiceUnavailableError: no acknowledgement within ``timeout_s``.
         """
-        pref = preference.model_copy(update={"sent_at_unix_s": time.time()})
+        update: dict[str, object] = {"sent_at_unix_s": time.time()}
+        if self.operator is not None:
+            update["operator"] = self.operator
+        pref = preference.model_copy(update=update)
         with self._cond:
             n_before = len(self.acks)
         self._pub.put(pref.model_dump_json())

@@ -184,8 +184,8 @@ ALLOWED = [
     ("bridge", _rk(keys.ROBOT_CONTROL_LEAF)),
     ("bridge", _rk(keys.TRIAL_SUMMARY_LEAF)),
     ("learner", keys.experiment_key("exp-a", keys.EXPERIMENT_STATE_LEAF)),
-    ("operator-alice", keys.experiment_key("exp-a", keys.EXPERIMENT_PREFERENCE_LEAF)),
-    ("operator-bob", keys.experiment_key("exp-b", keys.EXPERIMENT_PREFERENCE_LEAF)),
+    ("operator-alice", keys.preference_key("exp-a", "alice")),
+    ("operator-bob", keys.preference_key("exp-b", "bob")),
 ]
 DENIED = [
     ("operator-alice", _rk(keys.GAIT_LEAF)),  # only the learner drives gaits
@@ -200,6 +200,9 @@ DENIED = [
     ("learner", _rk(keys.ROBOT_HEARTBEAT_LEAF)),
     ("operator-alice", keys.experiment_key("exp-a", keys.EXPERIMENT_STATE_LEAF)),
     ("learner", keys.experiment_key("exp-a", keys.EXPERIMENT_PREFERENCE_LEAF)),
+    ("learner", keys.preference_key("exp-a", "alice")),
+    ("operator-alice", keys.experiment_key("exp-a", keys.EXPERIMENT_PREFERENCE_LEAF)),  # no name
+    ("operator-alice", keys.preference_key("exp-a", "bob")),  # as another operator
     ("operator-alice", keys.robot_key("other-robot", keys.ESTOP_LEAF)),  # not in the policy
     ("guest", "gaitpref/anything"),
 ]
@@ -256,17 +259,17 @@ def test_a_declared_publisher_is_filtered_too(sessions: dict[str, Any], inbox: I
 def test_an_operator_cannot_publish_another_experiments_preferences(
     sessions: dict[str, Any], inbox: Inbox,
 ) -> None:
-    own = keys.experiment_key("exp-a", keys.EXPERIMENT_PREFERENCE_LEAF)
-    other = keys.experiment_key("exp-b", keys.EXPERIMENT_PREFERENCE_LEAF)
-    sessions["operator-alice"].put(other, "alice on exp-b")
-    sessions["operator-bob"].put(own, "bob on exp-a")
-    sessions["operator-alice"].put(own, "alice on exp-a")
-    sessions["operator-bob"].put(other, "bob on exp-b")
-    assert inbox.wait((own, "alice on exp-a"))
-    assert inbox.wait((other, "bob on exp-b"))
+    alice_a, alice_b = keys.preference_key("exp-a", "alice"), keys.preference_key("exp-b", "alice")
+    bob_a, bob_b = keys.preference_key("exp-a", "bob"), keys.preference_key("exp-b", "bob")
+    sessions["operator-alice"].put(alice_b, "alice on exp-b")
+    sessions["operator-bob"].put(bob_a, "bob on exp-a")
+    sessions["operator-alice"].put(alice_a, "alice on exp-a")
+    sessions["operator-bob"].put(bob_b, "bob on exp-b")
+    assert inbox.wait((alice_a, "alice on exp-a"))
+    assert inbox.wait((bob_b, "bob on exp-b"))
     time.sleep(QUIET_S)
-    assert (other, "alice on exp-b") not in inbox.got
-    assert (own, "bob on exp-a") not in inbox.got
+    assert (alice_b, "alice on exp-b") not in inbox.got
+    assert (bob_a, "bob on exp-a") not in inbox.got
 
 
 def test_liveliness_and_queries_work_for_their_owners_only(sessions: dict[str, Any]) -> None:

@@ -23,6 +23,7 @@ from services.learner.experiment_store import ExperimentStore, StaleRecordError
 from services.learner.linecospar import LineCoSparNLP
 from services.local.harness import loopback_endpoint
 from services.optimizer_worker.settings import OptimizerClientSettings
+from shared import keys
 from shared.action_space import ActionSpace
 from shared.redis_client import RedisSettings, redis_client
 from shared.robot_client import RobotClient
@@ -186,6 +187,46 @@ def test_valid_preference_is_told_stored_and_acknowledged(
     ack2, err2 = svc.handle_preference(payload(message_id="m1", reason="smoother"))
     assert ack2.accepted and ack2.duplicate and err2 is None
     assert store.load("e1") == stored
+
+
+def test_the_operator_is_the_one_its_key_names(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    # On preference/<operator> (the one key a locked-down router lets operator-<operator>
+    # publish on) the operator is the authenticated one, not a free-form field.
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    alice = keys.preference_key("e1", "alice")
+    ack, err = svc.handle_preference(payload(message_id="m1", operator="mallory"),
+                                     key_expr=alice)
+    assert not ack.accepted and err is not None and err.field == "operator"
+    assert "'alice'" in err.problem
+    ack, err = svc.handle_preference(payload(message_id="m2"), key_expr=alice)
+    assert ack.accepted and err is None
+    stored = store.load("e1")
+    assert stored is not None and stored.iterations[0].preference is not None
+    assert stored.iterations[0].preference.operator == "alice"
+
+
+def test_an_operator_client_sends_on_its_own_key_through_the_node(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    from services.learner.experiment_node import ExperimentClient, ExperimentNode
+
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    endpoint = loopback_endpoint()
+    with open_session(ZenohSettings(mode="peer", listen=[endpoint])) as s_service, \
+            open_session(ZenohSettings(mode="peer", connect=[endpoint])) as s_alice, \
+            ExperimentNode(s_service, svc), \
+            ExperimentClient(s_alice, "e1", operator="alice") as alice:
+        assert alice.key[keys.EXPERIMENT_PREFERENCE_LEAF] == keys.preference_key("e1", "alice")
+        ack = alice.prefer(Preference(experiment_id="e1", iteration=0,
+                                      pairs=[PreferencePair(winner="B", loser="A")]))
+    assert ack.accepted
+    stored = store.load("e1")
+    assert stored is not None and stored.iterations[0].preference is not None
+    assert stored.iterations[0].preference.operator == "alice"
 
 
 REJECTIONS = [

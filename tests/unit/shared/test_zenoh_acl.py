@@ -59,8 +59,8 @@ def test_roles_publish_only_their_keys() -> None:
         f"{robot}/robot/gait", f"{robot}/robot/control", f"{robot}/robot/heartbeat",
     }
     assert _allowed(acl, "operator-alice", "ingress", "put") == {
-        f"{robot}/estop", "gaitpref/experiments/exp-a/preference",
-        "gaitpref/experiments/exp-b/preference",
+        f"{robot}/estop", "gaitpref/experiments/exp-a/preference/alice",
+        "gaitpref/experiments/exp-b/preference/alice",
     }
     assert _allowed(acl, "robot", "ingress", "liveliness_token") == {f"{robot}/alive/robot"}
     assert _allowed(acl, "bridge", "ingress", "liveliness_token") == {f"{robot}/alive/bridge"}
