@@ -111,9 +111,12 @@ def experiment_show(
     from services.learner.experiment_settings import ExperimentSettings
     from services.learner.experiment_store import ExperimentStore
 
-    if redis_url is None:
-        redis_url = build_settings(ExperimentSettings).redis.url
-    record = ExperimentStore.from_url(redis_url).load(experiment_id)
+    if redis_url is None:  # the settings' Redis, with its password and TLS
+        redis = build_settings(ExperimentSettings).redis
+        redis_url, store = redis.url, ExperimentStore.from_settings(redis)
+    else:
+        store = ExperimentStore.from_url(redis_url)
+    record = store.load(experiment_id)
     if record is None:
         raise InputError("--id", f"no experiment {experiment_id!r} in {redis_url}",
                          "pass the id given to gaitpref experiment run")
@@ -192,7 +195,18 @@ def prefer(
     zs = build_settings(
         ExperimentSettings, {"zenoh": {"connect": connect}} if connect else None
     ).zenoh
-    with open_session(zs) as session, ExperimentClient(session, experiment) as client:
+    # authenticated as operator-<name> (GAITPREF_EXPERIMENT_ZENOH__USERNAME): send on that
+    # operator's own key, the one a locked-down router lets it publish on
+    from shared.zenoh_acl import OPERATOR_USER_PREFIX
+
+    as_operator = None
+    if zs.username is not None and zs.username.startswith(OPERATOR_USER_PREFIX):
+        as_operator = zs.username.removeprefix(OPERATOR_USER_PREFIX)
+        if operator not in ("", as_operator):
+            raise InputError("--operator", f"is {operator!r} but this session authenticates "
+                             f"as {zs.username!r}", f"drop --operator or pass {as_operator!r}")
+    with open_session(zs) as session, \
+            ExperimentClient(session, experiment, operator=as_operator) as client:
         if wait_s > 0:
             _wait_for_prompt(client, iteration, wait_s=wait_s)
         fields: dict[str, Any]

@@ -30,6 +30,19 @@ def test_prefer_refuses_bad_arguments(
     assert f"{field}:" in err and "Fix:" in err
 
 
+def test_prefer_refuses_an_operator_other_than_the_authenticated_one(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__MODE", "client")
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__USERNAME", "operator-alice")
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__PASSWORD", "x")
+    code = main(["prefer", "--experiment", "e1", "--iteration", "0", "--winner", "A",
+                 "--loser", "B", "--operator", "bob"])
+    assert code == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "--operator:" in err and "operator-alice" in err
+
+
 def test_experiment_schemas_lists_keys_and_schemas(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["experiment", "schemas"]) == ExitStatus.OK
     out = json.loads(capsys.readouterr().out)
