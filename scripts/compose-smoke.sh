@@ -156,7 +156,8 @@ prefer_iteration() {
     log "the experiment service has ended: no prompt for iteration $i (the record tells why)"
     return 0
   fi
-  out="$(compose run --rm -T --no-deps operator prefer --experiment "$EXPERIMENT_ID" \
+  out="$(timeout 600 docker-compose -p "$project" --profile sim --profile tools \
+    run --rm -T --no-deps operator prefer --experiment "$EXPERIMENT_ID" \
     --iteration "$i" --winner A --operator smoke --reason "compose smoke" \
     --connect tcp/router:7447 --wait-s 400 --timeout-s 30 2>&1)"
   rc=$?
@@ -183,7 +184,8 @@ experiment_finished() {
 }
 
 check_record() {
-  compose run --rm -T --no-deps operator experiment show --id "$EXPERIMENT_ID" --json \
+  timeout 180 docker-compose -p "$project" --profile sim --profile tools \
+    run --rm -T --no-deps operator experiment show --id "$EXPERIMENT_ID" --json \
     >"$workdir/record.json" 2>"$workdir/record.err" || { cat "$workdir/record.err" >&2; return 1; }
   python3 - "$workdir/record.json" "$GAITPREF_EXPERIMENT_MAX_ITERATIONS" <<'EOF'
 import json, sys
