@@ -38,6 +38,11 @@ sharing the 10-node coarse start) and picks one per action from the predicted st
 exceed ``max_mesh_interval_s``. A solution on the 16-node mesh whose actual ``T`` exceeds the
 threshold after all is re-solved on the fine mesh from its resampled iterate. A warm start
 from either mesh is accepted (resampled, primal only, when it is from the other one).
+Measured (30 forward-simulated steps, worst relative error of step time / velocity / step
+length, ``benchmarks/solve_bench.py``): on 16 nodes, T = 1.03 s (h = 69 ms): 0.08-0.60 % over
+five grid gaits (hence the threshold of 65 ms, T <= 0.975 s on 16 nodes, for a margin below
+the 1 % target); T = 0.80-0.82 s (h = 53-55 ms): 0.10-0.11 %; on 24 nodes T = 1.17 s:
+0.15 %, T = 1.34-1.37 s (the slow corner, h = 58-60 ms): 0.06-0.51 %.
 
 Friction and clearance margins (``SolverOptions.mu_design``, default ``0.8 mu``, and
 ``swing_clearance_m``) are structural constants of the NLP; ``mu_design > mu`` is refused.

@@ -56,7 +56,8 @@ class SolverOptions(BaseModel):
     #: Node count of the finer mesh for slow steps (None: always ``n_nodes``), used when the
     #: mesh interval ``T / (n_nodes - 1)`` would exceed ``max_mesh_interval_s``.
     fine_n_nodes: Annotated[int, Field(ge=5, le=200)] | None = 24
-    max_mesh_interval_s: Annotated[float, Field(gt=0)] = 0.07
+    #: 65 ms: T <= 0.975 s on 16 nodes (measured drift over 30 steps <= 0.6 % at 69 ms).
+    max_mesh_interval_s: Annotated[float, Field(gt=0)] = 0.065
     print_level: Annotated[int, Field(ge=0, le=12)] = 0
     #: Linearize the closed-loop Poincare map of every solved gait (forward simulation, ~1 s)
     #: and report it in ``GaitResult.stability``; a gait with max |lambda| >= 1 is unstable.

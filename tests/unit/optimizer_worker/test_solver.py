@@ -272,8 +272,8 @@ def test_slow_corner_is_solved_on_the_fine_mesh_and_does_not_drift(  # type: ign
 def test_warm_start_from_the_other_mesh_is_resampled(  # type: ignore[no-untyped-def]
     solver: GaitSolver, slow_result
 ) -> None:
-    # a neighbour of the slow corner that is fast enough for the 16-node mesh (T = 1.0 s)
-    neighbour = [0.35, 0.6, 0.05, -0.2, 0.35]
+    # a neighbour of the slow corner that is fast enough for the 16-node mesh (T = 0.875 s)
+    neighbour = [0.4, 0.6, 0.05, -0.2, 0.35]
     assert solver.mesh_for(solver.predicted_step_time_s(np.asarray(neighbour))) is solver
     assert len(slow_result.warm_start.x) == solver.fine.n_x != solver.n_x
     r = solver.solve(neighbour, warm_start=slow_result.warm_start)
