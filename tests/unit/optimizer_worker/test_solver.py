@@ -258,9 +258,10 @@ def test_slow_corner_is_solved_on_the_fine_mesh_and_does_not_drift(  # type: ign
 
     r = slow_result
     assert r.success, r.message
-    assert solver.fine is not None
-    assert len(r.trajectory.q) == 2 * solver.options.fine_n_nodes - 1
-    assert r.step_time_s / (solver.options.fine_n_nodes - 1) <= solver.options.max_mesh_interval_s
+    fine_nodes = solver.options.fine_n_nodes
+    assert solver.fine is not None and fine_nodes is not None and r.trajectory is not None
+    assert len(r.trajectory.q) == 2 * fine_nodes - 1
+    assert r.step_time_s / (fine_nodes - 1) <= solver.options.max_mesh_interval_s
     assert r.options_hash == solver.options.options_hash()
     report, _ = simulate_gait(r, AmberParams(), n_steps=30, epsilon=solver.options.epsilon)
     assert not report.fell and report.n_completed == 30
@@ -275,9 +276,11 @@ def test_warm_start_from_the_other_mesh_is_resampled(  # type: ignore[no-untyped
     # a neighbour of the slow corner that is fast enough for the 16-node mesh (T = 0.875 s)
     neighbour = [0.4, 0.6, 0.05, -0.2, 0.35]
     assert solver.mesh_for(solver.predicted_step_time_s(np.asarray(neighbour))) is solver
+    assert solver.fine is not None
     assert len(slow_result.warm_start.x) == solver.fine.n_x != solver.n_x
     r = solver.solve(neighbour, warm_start=slow_result.warm_start)
     assert r.success and r.warm_started and "cold retry" not in r.message, r.message
+    assert r.trajectory is not None
     assert len(r.trajectory.q) == 2 * solver.options.n_nodes - 1
 
 
