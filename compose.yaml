@@ -139,6 +139,9 @@ services:
               "--real-time-factor", "${SIM_REAL_TIME_FACTOR:-1}"]
     secrets: []
     profiles: ["sim"]
+    environment:
+      # stop a trial when the bridge's heartbeats are silent this long (<= 0.5 s)
+      GAITPREF_BRIDGE_SIM_SUPERVISION_TIMEOUT_S:
     depends_on:
       router:
         condition: service_healthy

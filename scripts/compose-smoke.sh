@@ -25,7 +25,9 @@ export GAITPREF_REDIS_BASE_IMAGE="${GAITPREF_REDIS_BASE_IMAGE:-$local_base}"
 export GAITPREF_IMAGE_TAG="${GAITPREF_IMAGE_TAG:-smoke}"
 export EXPERIMENT_ID="smoke-$(date +%s)"
 export ROBOT_ID="amber3m-smoke"
-export SIM_REAL_TIME_FACTOR=0
+# the robot in real time (as hardware; a robot at full speed starves a busy host), with the
+# longest supervision timeout the robot accepts
+export SIM_REAL_TIME_FACTOR=1 GAITPREF_BRIDGE_SIM_SUPERVISION_TIMEOUT_S=0.5
 export GAITPREF_CONCURRENCY=1
 # Room for a solve on a busy CI host (12 s by default); the chain solve < task limit (+8 s) <
 # visibility timeout (the redelivery of the killed worker's task) <= recovery budget.
@@ -206,6 +208,12 @@ for it in record["iterations"]:
 answered = [it["iteration"] for it in record["iterations"] if it.get("preference")]
 if not answered:
     problems.append("no iteration was answered by the operator container")
+for it in record["iterations"]:
+    print(f"record: iteration {it['iteration']} {it['phase']}: " + "; ".join(
+        f"{t['slot']} {t['solve_status']}"
+        + (f" walked={t['summary'].get('walked')}" if t.get("summary") else "")
+        + (f" not run: {t['not_run_reason'][:120]}" if t.get("not_run_reason") else "")
+        for t in it["trials"]), file=sys.stderr)
 for p in problems:
     print("record:", p, file=sys.stderr)
 print(f"record: {record['status']}, {len(told)} iterations told, iterations {answered} "
