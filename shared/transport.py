@@ -91,10 +91,15 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         return zenoh.open(zenoh_config(settings))
     except zenoh.ZError as exc:
         reason = str(exc).split("  at ", 1)[0].strip()
+        # zenoh says the same when the router refuses the credentials: name both causes
+        auth = ("; a router with users_file refuses sessions without credentials: set the "
+                "username (the role) and password_file" if settings.username is None else
+                f"; or check the password of user {settings.username!r} (a router without "
+                "users_file refuses any credentials)")
         raise ServiceUnavailableError(
             f"zenoh ({settings.mode}, listen {settings.listen}, connect {settings.connect}): "
             f"{reason} Fix: start the router (gaitpref bridge or gaitpref router) or check the "
-            "connect/listen endpoints"
+            f"connect/listen endpoints{auth if settings.connect else ''}"
         ) from None
 
 
