@@ -49,6 +49,7 @@ def celery_config(settings: WorkerSettings) -> dict[str, Any]:
         "task_track_started": True,
         "task_time_limit": settings.effective_task_time_limit_s,
         "worker_concurrency": settings.concurrency,
+        "worker_proc_alive_timeout": settings.process_start_timeout_s,
         "worker_send_task_events": False,
         "worker_enable_remote_control": True,
     })

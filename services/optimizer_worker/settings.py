@@ -181,6 +181,12 @@ class WorkerSettings(OptimizerClientSettings, BaseSettings):
     #: action never changes).
     cache_ttl_s: Annotated[int, Field(gt=0)] | None = None
 
+    #: Celery's ``worker_proc_alive_timeout``: how long a new pool process may take to report
+    #: up. Each process builds its NLPs at start-up (2-3.5 s each on a quiet core, several
+    #: times that under load); Celery's default of 4 s killed every replacement of a lost
+    #: process before it was up, in an endless loop, so the worker never solved again.
+    process_start_timeout_s: Annotated[float, Field(gt=0)] = 180.0
+
     worker_log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     @model_validator(mode="after")
