@@ -40,6 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared import bezier
 from shared import robot_numerics as rn
 from shared.errors import InputError
+from shared.physical_rules import RULES
 from shared.robot_model import (
     ACTUATED,
     BASE_PITCH,
@@ -80,17 +81,26 @@ class SimOptions(BaseModel):
     #: Friction coefficient of the ground; None = the model's ``friction_coefficient``.
     friction_coefficient: Annotated[float, Field(gt=0)] | None = None
     #: A stance force outside the friction cone this long in a row is a slip (a fall) [s].
-    slip_time_s: Annotated[float, Field(gt=0)] = 0.005
+    slip_time_s: Annotated[float, Field(gt=0)] = RULES.slip_time_s
     baumgarte_omega_radps: Annotated[float, Field(gt=0)] = 40.0
     #: Treadmill belt acceleration limit when its speed is changed [m/s^2].
     treadmill_accel_mps2: Annotated[float, Field(gt=0)] = 2.0
     touchdown_min_tau: Annotated[float, Field(ge=0, le=1)] = 0.5
     #: A step longer than this multiple of the gait's step time is a fall (stumbled/stalled).
     max_step_time_factor: Annotated[float, Field(gt=1)] = 2.5
-    min_hip_height_m: Annotated[float, Field(gt=0)] = 0.45
-    max_pitch_rad: Annotated[float, Field(gt=0)] = 1.0
+    #: Fall rules (:data:`shared.physical_rules.RULES`, beside the NLP's design rules).
+    min_hip_height_m: Annotated[float, Field(gt=0)] = RULES.min_hip_height_m
+    max_pitch_rad: Annotated[float, Field(gt=0)] = RULES.max_pitch_rad
     #: Swing-toe penetration (before touchdown is allowed) counted as a scuff fall [m].
-    max_scuff_depth_m: Annotated[float, Field(gt=0)] = 0.02
+    max_scuff_depth_m: Annotated[float, Field(gt=0)] = RULES.max_scuff_depth_m
+    #: Touchdown timing jitter [s]: each impact is applied ``offset`` early or late, ``offset``
+    #: drawn uniformly in ``[-touchdown_jitter_s, touchdown_jitter_s]`` per step from
+    #: ``jitter_seed``. Early: when the swing toe, moving down, is predicted (linearly in its
+    #: height rate) to reach the ground within ``|offset|``; late: ``offset`` after it reached
+    #: it (the toe moves on, slightly into the ground). Resolved at the (sub)step rate, like
+    #: every touchdown. 0 (default): the impact at the crossing itself.
+    touchdown_jitter_s: Annotated[float, Field(ge=0, le=0.01)] = 0.0
+    jitter_seed: int = 0
 
 
 @dataclass
@@ -111,6 +121,10 @@ class SimState:
     #: Time the stance force has been outside the friction cone, without a break [s].
     slip_s: float = 0.0
     frames: int = 0
+    #: This step's touchdown offset [s] (< 0 early, > 0 late; ``SimOptions.touchdown_jitter_s``).
+    touchdown_offset_s: float = 0.0
+    #: When the swing toe reached the ground in this step, waiting for a late impact [s].
+    ground_reached_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -218,6 +232,8 @@ class AmberSim:
             self._S[leg] = S
         self._gait: _Gait | None = None
         self.state: SimState | None = None
+        #: Touchdown-jitter draws (reseeded by every :meth:`load`).
+        self._rng = np.random.default_rng(self.options.jitter_seed)
 
     @property
     def model_id(self) -> str:
@@ -266,8 +282,14 @@ class AmberSim:
         pin.forwardKinematics(self.model, self.data, q0)
         pin.updateFramePlacements(self.model, self.data)
         toe = self.data.oMf[self.toe_ids[RIGHT]].translation
-        self.state = SimState(q=q0, v=v0, contact_xz=np.array([toe[0], 0.0]))
+        self._rng = np.random.default_rng(self.options.jitter_seed)
+        self.state = SimState(q=q0, v=v0, contact_xz=np.array([toe[0], 0.0]),
+                              touchdown_offset_s=self._draw_touchdown_offset())
         return self.state
+
+    def _draw_touchdown_offset(self) -> float:
+        j = self.options.touchdown_jitter_s
+        return float(self._rng.uniform(-j, j)) if j > 0.0 else 0.0
 
     # ---- numerics --------------------------------------------------------------------------
     def _kinematics(self, q: FloatArray, v: FloatArray, stance: int) -> _Kin:
@@ -412,7 +434,7 @@ class AmberSim:
             sol = X[:, 0] + X[:, 1:5] @ u + X[:, 5]
             if not o.spring_feet:
                 a, lam = sol[:NV], sol[NV:]
-                if lam[1] <= 0.0:
+                if lam[1] <= RULES.liftoff_normal_force_n:
                     self._fall(f"stance toe lifted off (normal force {lam[1]:.1f} N)")
                 else:
                     self._friction(abs(lam[0]), lam[1], h_dt)
@@ -480,13 +502,21 @@ class AmberSim:
     def _touchdown(self, kin: _Kin) -> bool:
         assert self.state is not None
         s = self.state
-        if kin.p_swing[1] > 0.0 or float(kin.J_swing[1] @ s.v) >= 0.0:
+        vz = float(kin.J_swing[1] @ s.v)
+        early_s = max(-s.touchdown_offset_s, 0.0)
+        if vz >= 0.0 or kin.p_swing[1] + vz * early_s > 0.0:
             return False
         tau = self.phase(s.q, s.stance)
         if tau < self.options.touchdown_min_tau:
             if kin.p_swing[1] < -self.options.max_scuff_depth_m:
                 self._fall(f"swing toe hit the ground early (tau = {tau:.2f}): scuff")
             return False
+        late_s = max(s.touchdown_offset_s, 0.0)
+        if late_s > 0.0:
+            if s.ground_reached_s is None:
+                s.ground_reached_s = s.t_s
+            if s.t_s - s.ground_reached_s < late_s - 1e-12:
+                return False
         return True
 
     def _impact(self, kin: _Kin) -> None:
@@ -507,6 +537,8 @@ class AmberSim:
         s.contact_xz = np.array([kin.p_swing[0], 0.0])
         s.steps += 1
         s.step_start_s = s.t_s
+        s.ground_reached_s = None
+        s.touchdown_offset_s = self._draw_touchdown_offset()
 
     def _fall(self, reason: str) -> None:
         assert self.state is not None
@@ -532,7 +564,7 @@ class AmberSim:
             )
         else:
             knees = self._knee_heights()
-            if min(knees) < 0.0:
+            if min(knees) < RULES.min_knee_height_m:
                 self._fall("a knee touched the ground")
 
     def _knee_heights(self) -> tuple[float, float]:

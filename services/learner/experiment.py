@@ -8,7 +8,11 @@ Algorithm 1 on hardware). Each iteration:
    gaits in parallel), so while the operator watches gait ``A`` on the robot, ``B`` is already
    being solved (or is served from the gait cache);
 3. **run**: each solved gait is sent to the robot, in slot order, as one trial; the bridge's
-   :class:`~shared.schemas.bridge.TrialSummary` is recorded;
+   :class:`~shared.schemas.bridge.TrialSummary` is recorded. Only *certified* gaits are sent
+   (``GaitResult.certificate.certified``: drift, Poincare, toe height, friction and timing
+   margins, 1 kHz replays); an uncertified one counts as failed to solve, unless the operator
+   set ``ExperimentConfig.allow_uncertified_gaits`` (signed ``uncertified_override_by``): then
+   it is sent, logged as a warning and recorded with its failures and the override's name;
 4. **judge**: the service publishes an :class:`~shared.schemas.experiment.ExperimentState` with
    phase ``awaiting_preference`` and waits for a
    :class:`~shared.schemas.experiment.Preference` from any client; with
@@ -62,7 +66,7 @@ from shared.schemas.experiment import (
     slot_index,
     slot_label,
 )
-from shared.schemas.gait import GaitResult
+from shared.schemas.gait import UNCERTIFIED_STATUS, GaitResult
 
 log = logging.getLogger("gaitpref.experiment")
 
@@ -428,6 +432,9 @@ class ExperimentService:
     def _trial_command(self, it: IterationRecord, k: int, result: GaitResult,
                        trial_id: str) -> GaitCommand:
         t = it.trials[k]
+        if t.uncertified_override_by is not None and not result.success:
+            # converged but failed its certificate: the operator's override sends it anyway
+            result = result.model_copy(update={"success": True})
         return GaitCommand.from_gait_result(
             result, trial_id=trial_id, n_steps=self.config.trial_steps, gait_id=t.gait_id
         )
@@ -484,12 +491,38 @@ class ExperimentService:
             assert cur is not None
             t = cur.trials[k]
             r = got.result
-            if got.success:
+            certified, failures = certification_of(r)
+            override = self.config.uncertified_override_by
+            sendable = got.success and certified
+            if r is not None and not certified and _converged(r):
+                if self.config.allow_uncertified_gaits:
+                    sendable = True
+                    log.warning(
+                        "experiment %s: gait %s (action %s) is uncertified (%s) and will be "
+                        "sent to the robot under the override of %s", self.experiment_id,
+                        t.slot, r.action, clip_reason("; ".join(failures)), override,
+                    )
+                else:
+                    log.info("experiment %s: gait %s not sent, uncertified: %s",
+                             self.experiment_id, t.slot, clip_reason("; ".join(failures)))
+            if sendable:
                 assert r is not None
                 upd: dict[str, Any] = {
                     "solve_status": "solved", "gait_id": got.gait_id,
                     "solve_message": r.message, "solve_wall_time_s": r.wall_time_s,
                     "solve_cache_hit": r.cache_hit, "mcot_planned": r.mcot,
+                    "certified": certified, "certificate_failures": failures,
+                    "uncertified_override_by": None if certified else override,
+                }
+            elif r is not None and _converged(r):
+                upd = {
+                    "solve_status": "failed", "solve_wall_time_s": r.wall_time_s,
+                    "certified": False, "certificate_failures": failures,
+                    "solve_message": clip_reason(
+                        "uncertified, not sent to the robot: " + "; ".join(failures)
+                        + " (an operator may override: ExperimentConfig.allow_uncertified_gaits"
+                        " with uncertified_override_by)"
+                    ),
                 }
             else:
                 msg = got.error or (f"{r.status}: {r.message}" if r is not None else "no result")
@@ -502,7 +535,7 @@ class ExperimentService:
             self._update_current(cur.model_copy(update={"trials": trials}))
             if self._on_event is not None:
                 self._on_event("solved", self.record)
-            self._publish(f"gait {t.slot} {'solved' if got.success else 'failed to solve'}")
+            self._publish(f"gait {t.slot} {'solved' if sendable else 'failed to solve'}")
 
     def _set_trial(self, k: int, **upd: Any) -> TrialRecord:
         cur = self.record.current
@@ -534,6 +567,12 @@ class ExperimentService:
                        f"{secrets.token_hex(8)}")
                 t = self._set_trial(k, trial_id=tid, trial_attempts=t.trial_attempts + 1)
                 self._phase = "running"
+                if t.uncertified_override_by is not None:
+                    log.warning(
+                        "experiment %s: trial %s runs gait %s (action %s) UNCERTIFIED by the "
+                        "override of %s: %s", self.experiment_id, tid, t.slot, t.action,
+                        t.uncertified_override_by, clip_reason("; ".join(t.certificate_failures)),
+                    )
                 self._publish(f"iteration {cur.iteration}: running gait {t.slot} ({tid})")
                 command = self._trial_command(cur, k, result, tid)
             if stop.is_set():
@@ -803,6 +842,21 @@ class ExperimentService:
                 except ServiceUnavailableError:
                     log.warning("could not revoke a stale pre-solve")
         self._presolves = []
+
+
+def certification_of(result: GaitResult | None) -> tuple[bool, list[str]]:
+    """Whether ``result`` is a certified gait, and the reasons when it is not."""
+    if result is None:
+        return False, ["no result"]
+    cert = result.certificate
+    if cert is None:
+        return False, ["no certificate (solved with SolverOptions.certify=False or not converged)"]
+    return cert.certified and result.success, list(cert.failures)
+
+
+def _converged(result: GaitResult) -> bool:
+    """A gait to run: a success, or a converged solve that failed its certificate."""
+    return result.success or result.status == UNCERTIFIED_STATUS
 
 
 def _failed(t: TrialRecord) -> bool:

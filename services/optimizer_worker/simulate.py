@@ -62,6 +62,7 @@ from services.optimizer_worker.impact import impact_map
 from shared import bezier
 from shared import robot_numerics as rn
 from shared.errors import InputError
+from shared.physical_rules import RULES
 from shared.robot_model import (
     ACTUATED,
     BASE_PITCH,
@@ -338,9 +339,9 @@ class FallLimits:
         default_max_step_time_s: cap when no nominal step time is given [s].
     """
 
-    min_hip_height_m: float = 0.45
+    min_hip_height_m: float = RULES.min_hip_height_m
     tau_range: tuple[float, float] = (-0.5, 1.5)
-    min_normal_force_n: float = 0.0
+    min_normal_force_n: float = RULES.liftoff_normal_force_n
     max_step_time_factor: float = 3.0
     default_max_step_time_s: float = 3.0
 
@@ -571,6 +572,40 @@ def simulate_step(
     )
 
 
+def closed_loop_flow(
+    controller: BezierController,
+    x: npt.ArrayLike,
+    dt_s: float,
+    *,
+    integrator: IntegratorOptions | None = None,
+) -> FloatArray:
+    """The closed-loop stance state ``dt_s`` after ``x`` ``(nx,)`` (``dt_s < 0``: before it).
+
+    No touchdown or fall event: used to move a touchdown state a little in time (a touchdown
+    1 ms early is the state 1 ms before the crossing; 1 ms late, the toe moving on into the
+    ground). ``dt_s = 0`` returns ``x``.
+    """
+    opt = integrator or IntegratorOptions()
+    x = np.asarray(x, dtype=float)
+    if x.shape != (NX,):
+        raise InputError("x", f"has shape {x.shape}", f"pass a ({NX},) state")
+    if dt_s == 0.0:
+        return x.copy()
+
+    def rhs(_t: float, xx: FloatArray) -> FloatArray:
+        _, a, _ = controller.closed_loop(xx[:NQ], xx[NQ:])
+        return np.concatenate([xx[NQ:], a])
+
+    sol = solve_ivp(
+        rhs, (0.0, float(dt_s)), x, method="DOP853", rtol=opt.rtol, atol=opt.atol,
+        max_step=opt.max_step_s,
+    )
+    if not sol.success:
+        raise InputError("x", f"the closed loop cannot be integrated: {sol.message}",
+                         "pass a state of a walking gait")
+    return np.asarray(sol.y[:, -1], dtype=float)
+
+
 def simulate_walk(
     controller: BezierController,
     x0: npt.ArrayLike,
@@ -763,6 +798,7 @@ __all__ = [
     "StanceTerms",
     "StepRecord",
     "WalkResult",
+    "closed_loop_flow",
     "closure_error",
     "default_controller",
     "pinned_coordinates",

@@ -47,6 +47,14 @@ the 1 % target); T = 0.80-0.82 s (h = 53-55 ms): 0.10-0.11 %; on 24 nodes T = 1.
 Friction and clearance margins (``SolverOptions.mu_design``, default ``0.8 mu``, and
 ``swing_clearance_m``) are structural constants of the NLP; ``mu_design > mu`` is refused.
 
+Certification (``SolverOptions.certify``, default on): a converged gait is certified by
+:func:`services.optimizer_worker.certify.certify_gait` (30-step drift, the Poincare estimate on
+the same walk, dense toe height, friction and touchdown-timing margins, 1 kHz robot-simulator
+replays) and carries ``GaitResult.certificate``; a gait that fails a check is
+``success=False``, status ``Uncertified``, its message naming the failed checks. A drift failure
+on the 16-node mesh is first re-solved once on the fine mesh. The certificate's Poincare
+stability is the result's ``stability`` (no second simulation).
+
 The same action with the same warm start gives the same result (IPOPT and MUMPS are
 deterministic on one thread).
 """
@@ -64,8 +72,10 @@ import numpy as np
 from services.optimizer_worker import collocation as col
 from shared.action_space import ActionSpace
 from shared.errors import InputError
+from shared.physical_rules import RULES
 from shared.robot_model import AmberParams
 from shared.schemas.gait import (
+    UNCERTIFIED_STATUS,
     EssentialValues,
     GaitRequest,
     GaitResult,
@@ -84,7 +94,7 @@ WARM_MAX_ITER = 150
 #: Mesh of the coarse solve a cold solve starts from (see ``GaitSolver._cold_solve``).
 COARSE_NODES = 10
 #: ``SolverOptions.mu_design = None`` means this fraction of the model's ``mu``.
-DEFAULT_MU_DESIGN_FRACTION = 0.8
+DEFAULT_MU_DESIGN_FRACTION = RULES.mu_design_fraction
 
 
 def design_friction_coefficient(params: AmberParams, options: SolverOptions) -> float:
@@ -356,10 +366,64 @@ class GaitSolver:
             mesh = fine
         result = mesh._result(a, p, sol, warm_started=warm_start is not None)
         result = result.model_copy(update={"options_hash": self.options.options_hash()})
+        if result.success and self.options.certify:
+            return self._certified(result, a, p, sol, mesh, deadline, progress)
         if result.success and self.options.poincare_stability:
             stability = gait_stability(result, self.params, epsilon=self.options.epsilon)
             result = result.model_copy(update={"stability": stability})
         return result
+
+    def _certified(
+        self,
+        result: GaitResult,
+        a: np.ndarray,
+        p: np.ndarray,
+        sol: _Solution,
+        mesh: GaitSolver,
+        deadline: float,
+        progress: ProgressCallback | None,
+    ) -> GaitResult:
+        """``result`` with its certificate (and the stability it computed); a gait that fails
+        a check is ``success=False``, status ``Uncertified``, after one re-solve on the fine
+        mesh when the failure is the forward-simulation drift (a mesh too coarse for it)."""
+        from services.optimizer_worker.certify import certify_gait, drift_failed
+
+        def certified(r: GaitResult) -> GaitResult:
+            cert, stability = certify_gait(
+                r, self.params, options=self.options, mu_design=self.mu_design
+            )
+            return r.model_copy(update={"certificate": cert, "stability": stability})
+
+        result = certified(result)
+        cert = result.certificate
+        assert cert is not None
+        if (
+            not cert.certified
+            and drift_failed(cert)
+            and mesh is self
+            and self.fine is not None
+            and time.perf_counter() < deadline
+        ):
+            fine = self.fine
+            fine._forwarder.iteration = self._forwarder.iteration
+            refined = fine._run(col.resample(self.nlp, sol.x, fine.nlp), p, None, progress)
+            note = (
+                f"re-solved on the {fine.options.n_nodes}-node mesh: drifted in forward "
+                f"simulation on {self.options.n_nodes} nodes"
+            )
+            again = fine._result(a, p, _chain(sol, refined, note), warm_started=result.warm_started)
+            again = again.model_copy(update={"options_hash": self.options.options_hash()})
+            if again.success:
+                result = certified(again)
+                cert = result.certificate
+                assert cert is not None
+        if cert.certified:
+            return result
+        return result.model_copy(update={
+            "success": False,
+            "status": UNCERTIFIED_STATUS,
+            "message": f"uncertified: {'; '.join(cert.failures)} ({result.message})",
+        })
 
     def _fit_warm_start(self, warm_start: WarmStart, mesh: GaitSolver) -> WarmStart:
         """``warm_start`` for ``mesh``: as given when it fits, else resampled from the other

@@ -40,7 +40,7 @@ post-impact state's scale (|v| ~ 2 rad/s). ``return_tolerance`` (default 0.05, m
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -424,6 +424,7 @@ def stability_of(
     x_start: npt.ArrayLike,
     *,
     nominal_step_time_s: float | None = None,
+    walked: Sequence[npt.ArrayLike] = (),
 ) -> Stability:
     """The Poincare stability of a gait (the one estimate; see (c) in the module docstring).
 
@@ -431,22 +432,30 @@ def stability_of(
         controller: the closed-loop controller of the gait.
         x_start: ``(nx,)`` a post-impact state of the gait (its ``x0``, or a later one).
         nominal_step_time_s: the gait's step time [s] (for the slow-step fall criterion).
+        walked: post-impact states ``(nx,)`` of the steps already simulated from ``x_start``
+            with :data:`POINCARE_INTEGRATOR` (``P(x_start), P(P(x_start)), ...``, e.g. the
+            certificate's drift walk): the fixed point is sought along them first, so no step
+            is simulated twice.
 
     Raises:
         InputError: if a step of the return map falls.
     """
     step = sim.pinned_coordinates(np.asarray(x_start, dtype=float))
+    known = [sim.pinned_coordinates(np.asarray(x, dtype=float)) for x in walked]
 
     def pmap(z: FloatArray) -> FloatArray:
         return sim.return_map(
             controller, z, nominal_step_time_s=nominal_step_time_s, integrator=POINCARE_INTEGRATOR
         )
 
-    z, p_z = step, pmap(step)
-    for _ in range(MAX_SETTLE_STEPS):
+    def next_of(k: int, z: FloatArray) -> FloatArray:
+        return known[k] if k < len(known) else pmap(z)
+
+    z, p_z = step, next_of(0, step)
+    for k in range(1, MAX_SETTLE_STEPS + 1):
         if float(np.max(np.abs(p_z - z))) <= FIXED_POINT_TOLERANCE:
             break
-        z, p_z = p_z, pmap(p_z)
+        z, p_z = p_z, next_of(k, p_z)
     pc = sim.poincare_eigenvalues(
         controller,
         controller.biped.complete_state(z),

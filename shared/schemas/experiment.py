@@ -227,6 +227,22 @@ class ExperimentConfig(BaseModel):
     #: (single-winner answers and "no preference"; the unused ones are revoked), so the next
     #: gaits come from the cache.
     presolve_next: bool = False
+    #: Operator override: also send gaits that failed their certificate (or carry none, solved
+    #: with ``SolverOptions.certify=False``) to the robot. Off: only certified gaits are run.
+    #: Needs ``uncertified_override_by``; every gait sent under it is logged and recorded
+    #: (``TrialRecord.uncertified_override_by``, ``certificate_failures``).
+    allow_uncertified_gaits: bool = False
+    #: Who allowed uncertified gaits (an operator's name), required with the override.
+    uncertified_override_by: Annotated[str, Field(min_length=1, max_length=128)] | None = None
+
+    @model_validator(mode="after")
+    def _override_is_signed(self) -> ExperimentConfig:
+        if self.allow_uncertified_gaits and not self.uncertified_override_by:
+            raise ValueError(
+                "allow_uncertified_gaits needs uncertified_override_by: name the operator who "
+                "allows gaits without a passed certificate on the robot"
+            )
+        return self
 
 
 SolveStatus = Literal["pending", "solved", "failed"]
@@ -247,6 +263,13 @@ class TrialRecord(BaseModel):
     solve_wall_time_s: float | None = None
     solve_cache_hit: bool | None = None
     mcot_planned: float | None = None
+    #: The solved gait passed its certificate (None: not solved yet or not converged).
+    certified: bool | None = None
+    #: Why the gait is uncertified (the certificate's failures; empty when it passed).
+    certificate_failures: list[str] = Field(default_factory=list)
+    #: Sent to the robot uncertified under this operator's override
+    #: (``ExperimentConfig.uncertified_override_by``); None: not sent uncertified.
+    uncertified_override_by: str | None = None
     trial_id: str | None = None
     trial_attempts: int = 0
     #: The bridge refused the gait (with the reason) or did not answer.

@@ -20,8 +20,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from shared.bezier import BezierGait
+from shared.physical_rules import RULES
 
 SCHEMA_VERSION = 1
+#: ``GaitResult.status`` of a converged solve that failed its certificate (``success=False``).
+UNCERTIFIED_STATUS = "Uncertified"
 
 Vector5 = Annotated[list[float], Field(min_length=5, max_length=5)]
 Vector14 = Annotated[list[float], Field(min_length=14, max_length=14)]
@@ -44,7 +47,8 @@ class SolverOptions(BaseModel):
     delta: Vector5 = Field(default_factory=lambda: [0.005, 0.0, 0.0, 0.005, 0.005])
     epsilon: Annotated[float, Field(gt=0)] = 15.0
     step_time_bounds_s: tuple[float, float] = (0.3, 1.4)
-    min_normal_force_n: Annotated[float, Field(ge=0)] = 10.0
+    #: Smallest stance normal force [N] (:data:`shared.physical_rules.RULES`).
+    min_normal_force_n: Annotated[float, Field(ge=0)] = RULES.min_normal_force_n
     #: Design friction coefficient of the stance force and the impact impulse,
     #: ``|f_x| <= mu_design f_z`` at every collocation point and at impact. None: 0.8 times the
     #: model's ``mu`` (``AmberParams.friction_coefficient``); a value above ``mu`` is refused.
@@ -52,7 +56,7 @@ class SolverOptions(BaseModel):
     #: Peak ``c`` [m] of the swing-toe clearance profile ``h(tau) >= c 4 tau (1 - tau)``
     #: enforced at every interior collocation point (capped by the clearance target); 0: only
     #: ``h >= 0``.
-    swing_clearance_m: Annotated[float, Field(ge=0, le=0.05)] = 0.015
+    swing_clearance_m: Annotated[float, Field(ge=0, le=0.05)] = RULES.swing_clearance_m
     #: Node count of the finer mesh for slow steps (None: always ``n_nodes``), used when the
     #: mesh interval ``T / (n_nodes - 1)`` would exceed ``max_mesh_interval_s``.
     fine_n_nodes: Annotated[int, Field(ge=5, le=200)] | None = 24
@@ -62,6 +66,12 @@ class SolverOptions(BaseModel):
     #: Linearize the closed-loop Poincare map of every solved gait (forward simulation, ~1 s)
     #: and report it in ``GaitResult.stability``; a gait with max |lambda| >= 1 is unstable.
     poincare_stability: bool = True
+    #: Certify every converged gait before calling it a success (:class:`GaitCertificate`,
+    #: ``services.optimizer_worker.certify``: 30-step drift, Poincare eigenvalues, dense toe
+    #: height, friction and touchdown-timing margins, 1 kHz robot-simulator replays; a few
+    #: seconds per gait). False only on purpose (benchmarks of the bare NLP): an uncertified
+    #: success is refused by the experiment service unless an operator overrides it.
+    certify: bool = True
 
     def options_hash(self) -> str:
         """Stable hash of every option that changes the solution (print level excluded)."""
@@ -126,6 +136,98 @@ class Stability(BaseModel):
     stable: bool
     wall_time_s: float = 0.0
     message: str = ""
+
+
+Relation = Literal["<", "<=", ">", ">="]
+
+
+class CertificateCheck(BaseModel):
+    """One figure of a :class:`GaitCertificate` with its threshold and whether it passed.
+
+    ``passed`` is ``value <relation> threshold``; a figure that could not be computed (the
+    simulation fell before it) is ``value=None`` and fails.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    value: float | None
+    relation: Relation
+    threshold: float
+    unit: str
+    passed: bool
+    detail: str = ""
+
+    @classmethod
+    def of(
+        cls, value: float | None, relation: Relation, threshold: float, unit: str,
+        detail: str = "",
+    ) -> CertificateCheck:
+        """The check of ``value`` against ``threshold`` (None or NaN fails)."""
+        ok = False
+        if value is not None and np.isfinite(value):
+            ok = {
+                "<": value < threshold, "<=": value <= threshold,
+                ">": value > threshold, ">=": value >= threshold,
+            }[relation]
+        v = None if value is None or not np.isfinite(value) else float(value)
+        return cls(value=v, relation=relation, threshold=float(threshold), unit=unit,
+                   passed=bool(ok), detail=detail)
+
+
+class GaitCertificate(BaseModel):
+    """The checks a gait passes before it is called a success (or sent to a robot).
+
+    Built by ``services.optimizer_worker.certify.certify_gait`` from the gait alone (its
+    Bezier virtual constraints, ``x0`` and, for an optimizer gait, its returned trajectory),
+    never from the NLP's own constraint values. Friction "use" is ``|f_x| / f_z``.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    #: Every check passed.
+    certified: bool
+    #: One reason per failed check (``"<name>: <value> <unit> not <relation> <threshold>"``).
+    failures: list[str]
+    #: Friction coefficient of the ground ``mu`` and the design coefficient ``mu_design`` [-].
+    mu: float
+    mu_design: float
+    #: Forward-simulated steps of the drift check.
+    drift_steps: int
+    #: Relative drift of step time, velocity and step length over ``drift_steps`` (worst step).
+    drift_step_time: CertificateCheck
+    drift_velocity: CertificateCheck
+    drift_step_length: CertificateCheck
+    #: Leading ``|lambda|`` of the Poincare map (the solver's :class:`Stability`).
+    poincare_max_abs_eigenvalue: CertificateCheck
+    eigenvalues_abs: list[float]
+    #: Dense minimum swing-toe height of the final Bezier gait away from lift-off/touchdown [m].
+    min_swing_toe_height_m: CertificateCheck
+    #: Dense minimum of ``height - clearance profile`` over the swing [m].
+    clearance_profile_margin_m: CertificateCheck
+    #: Largest ``|f_x| / f_z`` of the stance force and of the impact impulse (``<= mu_design``).
+    max_stance_friction_use: CertificateCheck
+    impact_friction_use: CertificateCheck
+    #: Smallest stance normal force [N].
+    min_normal_force_n: CertificateCheck
+    #: Impact impulse ``|F_x| / F_z`` of a touchdown 1 ms early / late (``<= mu``: in the cone).
+    impact_friction_use_early: CertificateCheck
+    impact_friction_use_late: CertificateCheck
+    #: Smallest hip height along the step against the robot simulator's fall rule [m].
+    min_hip_height_m: CertificateCheck
+    #: Steps walked in the 1 kHz robot simulator: nominal, after a push, with touchdown jitter.
+    robot_sim_nominal_steps: CertificateCheck
+    robot_sim_push_steps: CertificateCheck
+    robot_sim_jitter_steps: CertificateCheck
+    #: Where the friction and force figures come from: the returned trajectory and the
+    #: simulated walk, or the simulated walk only (a released gait carries no trajectory).
+    force_source: Literal["trajectory+simulation", "simulation"]
+    wall_time_s: float = 0.0
+
+    def checks(self) -> dict[str, CertificateCheck]:
+        """Every check by name, in field order."""
+        return {
+            name: value for name, value in self if isinstance(value, CertificateCheck)
+        }
 
 
 class GaitTrajectory(BaseModel):
@@ -219,6 +321,9 @@ class GaitResult(BezierGaitFields):
     max_friction_ratio: float
     trajectory: GaitTrajectory | None = None
     stability: Stability | None = None
+    #: The checks of the solved gait (None: not certified, ``SolverOptions.certify=False`` or
+    #: the solve did not converge). With certification on, ``success`` implies ``certified``.
+    certificate: GaitCertificate | None = None
     warm_started: bool = False
     warm_start: WarmStart | None = None
     #: Served from the gait cache (no solve), set by the optimizer workers.

@@ -404,3 +404,87 @@ def test_a_huge_rejected_preference_is_stored_capped_at_1_kb(
     assert 1000 <= len(entry["payload"].encode()) <= 1024
     assert raw.decode().startswith(entry["payload"])
     assert len(json.dumps(entry)) < 4096
+
+
+# ---- certified gaits only ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def walking_robot() -> Iterator[RobotClient]:
+    """A robot that runs trials: the bridge and the simulated robot in this process."""
+    from services.local.harness import EmbeddedRobot
+
+    with EmbeddedRobot.running() as rig:
+        zs = ZenohSettings(mode="client", connect=[rig.endpoint])
+        with open_session(zs) as session, RobotClient(session, rig.robot_id) as client:
+            yield client
+
+
+def _uncertified_solver(redis_server: str) -> CelerySolveClient:
+    """A solve client whose first batch is in the gait cache, solved without a certificate
+    (``SolverOptions.certify=False``: a converged gait that carries none)."""
+    from services.optimizer_worker import verify
+    from shared import released_gaits
+    from shared.robot_model import AmberParams
+    from shared.schemas.gait import SolverOptions
+
+    options = SolverOptions(certify=False)
+    client = CelerySolveClient(
+        OptimizerClientSettings(redis=RedisSettings(url=redis_server), solver_options=options)
+    )
+    gait = verify.result_from_released(released_gaits.entry("amber_p", 19), AmberParams())
+    for a in make_learner(ExperimentConfig(), SPACE).ask():
+        client._cache.put(gait.model_copy(update={
+            "action": a.tolist(), "options_hash": options.options_hash(), "wall_time_s": 1.0,
+            "max_violation": 0.0, "mcot": 0.1, "peak_torque_nm": 50.0,
+            "min_normal_force_n": 100.0, "max_friction_ratio": 0.3,
+        }))
+    return client
+
+
+def test_an_uncertified_gait_is_not_sent_to_the_robot(
+    store: ExperimentStore, redis_server: str, walking_robot: RobotClient,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    svc = ExperimentService(
+        experiment_id="uncert-refused", store=store, solver=_uncertified_solver(redis_server),
+        robot=walking_robot, config=ExperimentConfig(trial_steps=4), clock=lambda: 1000.0,
+    )
+    svc.open()
+    svc.advance()
+    trials = svc.record.iterations[0].trials
+    for t in trials:
+        assert t.solve_status == "failed" and t.certified is False
+        assert t.solve_message.startswith("uncertified, not sent to the robot: no certificate")
+        assert t.trial_attempts == 0 and t.summary is None and t.trial_id is None
+        assert t.uncertified_override_by is None
+    assert "UNCERTIFIED" not in caplog.text
+
+
+def test_an_operator_override_sends_it_and_is_logged_and_recorded(
+    store: ExperimentStore, redis_server: str, walking_robot: RobotClient,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    config = ExperimentConfig(trial_steps=4, allow_uncertified_gaits=True,
+                              uncertified_override_by="operator-h")
+    svc = ExperimentService(
+        experiment_id="uncert-override", store=store, solver=_uncertified_solver(redis_server),
+        robot=walking_robot, config=config, clock=lambda: 1000.0,
+    )
+    svc.open()
+    with caplog.at_level("WARNING", logger="gaitpref.experiment"):
+        svc.advance()
+    stored = store.load("uncert-override")
+    assert stored is not None
+    for t in stored.iterations[0].trials:
+        assert t.solve_status == "solved" and t.certified is False
+        assert t.uncertified_override_by == "operator-h"
+        assert t.certificate_failures and "no certificate" in t.certificate_failures[0]
+        assert t.summary is not None and t.summary.walked, t.not_run_reason
+        assert f"trial {t.trial_id} runs gait {t.slot}" in caplog.text
+    assert "UNCERTIFIED by the override of operator-h" in caplog.text
+
+
+def test_the_override_must_name_the_operator() -> None:
+    with pytest.raises(ValueError, match="uncertified_override_by"):
+        ExperimentConfig(allow_uncertified_gaits=True)

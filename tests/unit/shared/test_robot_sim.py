@@ -237,3 +237,38 @@ def test_released_gaits_walk_20_steps_at_1khz(name: str, entry: dict[str, Any]) 
     else:
         assert not sim.state.fallen, sim.state.fall_reason
         assert sim.state.steps == 20
+
+
+def test_touchdown_jitter_moves_each_impact_by_up_to_its_bound(
+    released_a_star: dict[str, Any],
+) -> None:
+    cmd = command_from_released(released_a_star, trial_id="jit", n_steps=6)
+    nominal, jittered, again = (
+        AmberSim(),
+        AmberSim(options=SimOptions(touchdown_jitter_s=1e-3, jitter_seed=3)),
+        AmberSim(options=SimOptions(touchdown_jitter_s=1e-3, jitter_seed=3)),
+    )
+    step_times: dict[str, list[float]] = {}
+    offsets: list[float] = []
+    for label, sim in (("nominal", nominal), ("jittered", jittered), ("again", again)):
+        sim.load(cmd)
+        assert sim.state is not None
+        times: list[float] = []
+        for _ in range(60_000):
+            offset = sim.state.touchdown_offset_s
+            f = sim.step()
+            if f.events & EVENT_STEP:
+                times.append(f.t_s)
+                if label == "jittered":
+                    offsets.append(offset)
+            if f.events & EVENT_END:
+                break
+        assert not sim.state.fallen, sim.state.fall_reason
+        step_times[label] = times
+    # seeded: the same seed gives the same trial; offsets within +-1 ms, not all zero
+    assert step_times["jittered"] == step_times["again"]
+    assert all(abs(o) <= 1e-3 for o in offsets) and any(abs(o) > 1e-4 for o in offsets)
+    first_nominal, first_jittered = step_times["nominal"][0], step_times["jittered"][0]
+    assert abs(first_jittered - first_nominal) <= 2e-3 + 1e-9
+    # without jitter nothing changes: the default options give the nominal trial
+    assert SimOptions().touchdown_jitter_s == 0.0
