@@ -29,9 +29,11 @@ export ROBOT_ID="amber3m-smoke"
 # longest supervision timeout the robot accepts
 export SIM_REAL_TIME_FACTOR=1 GAITPREF_BRIDGE_SIM_SUPERVISION_TIMEOUT_S=0.5
 export GAITPREF_CONCURRENCY=1
-# Room for a solve on a busy CI host (12 s by default); the chain solve < task limit (+8 s) <
-# visibility timeout (the redelivery of the killed worker's task) <= recovery budget.
-export GAITPREF_SOLVE_TIME_LIMIT_S=60 GAITPREF_VISIBILITY_TIMEOUT_S=75 GAITPREF_RECOVERY_BUDGET_S=80
+# Room for a solve on a busy CI host (12 s by default; a worker's first task also builds the
+# NLP, 87 s on a loaded 2-core host); the chain solve < task limit (+8 s) < visibility timeout
+# (the redelivery of the killed worker's task) <= recovery budget.
+export GAITPREF_SOLVE_TIME_LIMIT_S=150 GAITPREF_VISIBILITY_TIMEOUT_S=170 \
+  GAITPREF_RECOVERY_BUDGET_S=175
 export GAITPREF_EXPERIMENT_MAX_ITERATIONS=3
 export GAITPREF_EXPERIMENT_TRIAL_STEPS=10
 export GAITPREF_EXPERIMENT_PRESOLVE_NEXT=false   # only the solves each iteration needs
