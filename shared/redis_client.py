@@ -6,8 +6,9 @@ store) has socket timeouts, so a vanished Redis never hangs a call, and redis-py
 redis-py for ``retry_budget_s`` seconds before the error reaches the caller. The same settings
 give Celery's broker and result backend their timeouts and TLS options.
 
-A password set in :attr:`RedisSettings.password` is injected into every URL that carries none
-(keeps it out of URL strings in configuration files).
+A user name and password set in :attr:`RedisSettings.username` / :attr:`RedisSettings.password`
+are injected into every URL that carries none (keeps them out of URL strings in configuration
+files); the deployed Redis has one ACL user per role (``deploy/redis/users.acl``).
 """
 
 from __future__ import annotations
@@ -46,6 +47,11 @@ class RedisSettings(BaseModel):
 
     #: ``redis://[:password@]host:port/db`` or ``rediss://`` (TLS).
     url: str = "redis://127.0.0.1:6379/0"
+    #: Redis ACL user (``deploy/redis/users.acl``: worker, learner, operator, healthcheck),
+    #: injected with the password into every URL that carries no credentials; None = the
+    #: ``default`` user (a password alone, ``requirepass``).
+    username: str | None = Field(default=None, min_length=1, max_length=64,
+                                 pattern=r"^[A-Za-z0-9_.-]+$")
     #: Password injected into every URL that carries none.
     password: SecretStr | None = None
     #: ``rediss://`` only: certificate verification of the Redis server.
@@ -61,16 +67,19 @@ class RedisSettings(BaseModel):
     retry_budget_s: Annotated[float, Field(ge=0)] = 10.0
 
     def resolve(self, url: str | None = None) -> str:
-        """``url`` (None = :attr:`url`) with :attr:`password` injected if it carries none."""
+        """``url`` (None = :attr:`url`) with :attr:`username` and :attr:`password` injected if
+        it carries no password (a user name in the URL wins over :attr:`username`)."""
         url = self.url if url is None else url
-        if self.password is None:
+        if self.password is None and self.username is None:
             return url
         parts = urlsplit(url)
         if parts.password:
             return url
-        user = quote(parts.username or "", safe="")
-        secret = quote(self.password.get_secret_value(), safe="")
-        netloc = f"{user}:{secret}@{parts.hostname or ''}"
+        user = quote(parts.username or self.username or "", safe="")
+        netloc = user
+        if self.password is not None:
+            netloc += ":" + quote(self.password.get_secret_value(), safe="")
+        netloc += f"@{parts.hostname or ''}"
         if parts.port is not None:
             netloc += f":{parts.port}"
         return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))

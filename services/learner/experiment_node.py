@@ -124,6 +124,7 @@ def run(
     from shared.robot_client import RobotClient
     from shared.transport import open_session
 
+    settings.check_safe()
     store = ExperimentStore.from_settings(settings.redis)
     solver = CelerySolveClient(settings.optimizer)
     with open_session(settings.zenoh) as session, \

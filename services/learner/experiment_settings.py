@@ -20,6 +20,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services.optimizer_worker.settings import OptimizerClientSettings
+from shared.errors import InputError
 from shared.redis_client import RedisSettings
 from shared.schemas.experiment import ExperimentConfig, ExperimentId
 from shared.zenoh_settings import ZenohSettings, service_defaults
@@ -50,6 +51,28 @@ class ExperimentSettings(BaseSettings):
     solve_timeout_s: Annotated[float, Field(gt=0)] = 600.0
     trial_timeout_s: Annotated[float, Field(gt=0)] = 300.0
     presolve_next: bool = False
+
+    def check_safe(self) -> None:
+        """Refuse an unsafe deployed profile at start-up: the ``deployed`` profile of the
+        optimizer client (``GAITPREF_EXPERIMENT_OPTIMIZER__PROFILE``) is the service's, and
+        covers the experiment store as well as the broker, backend and cache.
+
+        Raises:
+            InputError: a passwordless (or unverified TLS) Redis of the records (field
+                ``redis.url``) or of the optimizer (see
+                :meth:`OptimizerClientSettings.check_safe`).
+        """
+        if self.optimizer.profile != "deployed":
+            return
+        try:
+            self.redis.check_safe()
+        except InputError as exc:
+            raise InputError(
+                f"redis.{exc.field}", exc.problem,
+                "set GAITPREF_EXPERIMENT_REDIS__PASSWORD (or ..._PASSWORD_FILE in a container) "
+                "and GAITPREF_EXPERIMENT_REDIS__USERNAME, or put them in the URL",
+            ) from exc
+        self.optimizer.check_safe()
 
     def experiment_config(self) -> ExperimentConfig:
         """The configuration of a new experiment (a stored one keeps its own)."""

@@ -7,6 +7,7 @@ import pytest
 from pydantic import ValidationError
 
 from services.learner.experiment_settings import ExperimentSettings
+from shared.errors import InputError
 from shared.zenoh_settings import ZenohSettings
 
 
@@ -30,3 +31,17 @@ def test_invalid_zenoh_settings_fail_at_construction(monkeypatch: pytest.MonkeyP
     monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__CONNECT", "[]")
     with pytest.raises(ValidationError, match="never meet"):
         ExperimentSettings()
+
+
+def test_deployed_profile_refuses_a_passwordless_experiment_store() -> None:
+    broker = {"url": "redis://redis:6379/0", "username": "learner", "password": "b"}
+    deployed = {"profile": "deployed", "redis": broker}
+    with pytest.raises(InputError, match="GAITPREF_EXPERIMENT_REDIS__PASSWORD") as info:
+        ExperimentSettings(redis={"url": "redis://redis:6379/2"}, optimizer=deployed).check_safe()
+    assert info.value.field == "redis.url"
+    with pytest.raises(InputError, match="url"):  # the optimizer's broker is checked too
+        ExperimentSettings(redis={"url": "redis://redis:6379/2", "password": "r"},
+                           optimizer={"profile": "deployed"}).check_safe()
+    ExperimentSettings(redis={"url": "redis://redis:6379/2", "username": "learner",
+                              "password": "r"}, optimizer=deployed).check_safe()
+    ExperimentSettings(redis={"url": "redis://redis:6379/2"}).check_safe()  # dev: allowed

@@ -23,6 +23,19 @@ def test_password_is_injected_only_into_urls_without_one() -> None:
     assert RedisSettings(url="redis://redis:6379/0").resolve() == "redis://redis:6379/0"
 
 
+def test_username_is_injected_with_the_password() -> None:
+    s = RedisSettings(url="redis://redis:6379/2", username="learner", password=SecretStr("p w"))
+    assert s.resolve() == "redis://learner:p%20w@redis:6379/2"
+    assert s.resolve("redis://worker:x@redis:6379/0") == "redis://worker:x@redis:6379/0"
+    assert RedisSettings(url="redis://redis:6379/0", username="monitor").resolve() == (
+        "redis://monitor@redis:6379/0"
+    )
+    with pytest.raises(ValidationError, match="username"):
+        RedisSettings(username="a b")
+    with pytest.raises(InputError, match="password"):
+        RedisSettings(url="redis://redis:6379/0", username="worker").check_safe()
+
+
 def test_tls_options_only_for_rediss() -> None:
     s = RedisSettings(url="rediss://redis:6380/0", tls_ca_certs_path="/ca.pem")
     assert s.ssl_options() == {"ssl_cert_reqs": ssl.CERT_REQUIRED, "ssl_ca_certs": "/ca.pem"}
