@@ -17,6 +17,11 @@ into one line on stderr and an :class:`ExitStatus`:
 * any other :class:`~shared.errors.GaitprefError`: ``error: ...``, ``ERROR`` (1);
 * Ctrl-C: ``INTERRUPTED`` (130). Any other exception is a bug and keeps its traceback.
 
+It also holds what every command module shares around the boundary: :func:`given` (the options
+a user gave, as settings overrides), :func:`configure_logging`, and the ``python -m`` entries
+:func:`exit_commands` (a service's commands, standalone) and :func:`exit_service` (a service from
+its environment settings).
+
 It lives in ``shared/`` because the services' own command modules raise these errors and their
 ``python -m`` entries use this boundary, and a service may not import the composition root.
 """
@@ -24,6 +29,7 @@ It lives in ``shared/`` because the services' own command modules raise these er
 from __future__ import annotations
 
 import enum
+import logging
 import sys
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -196,3 +202,56 @@ def run_app(app: typer.Typer, argv: list[str] | None = None) -> ExitStatus:
 def exit_app(app: typer.Typer, argv: list[str] | None = None) -> None:
     """Run ``app`` with :func:`run_app` and exit the process with its status."""
     sys.exit(int(run_app(app, argv)))
+
+
+def given(**options: Any) -> dict[str, Any]:
+    """The command-line options the user gave (not None, not an empty list), as settings
+    overrides; a nested options group (e.g. ``zenoh={"connect": [...]}``) is kept only if it
+    holds a given option."""
+    out: dict[str, Any] = {}
+    for name, value in options.items():
+        if isinstance(value, dict):
+            value = given(**value) or None
+        if value is not None and value != []:
+            out[name] = value
+    return out
+
+
+def configure_logging(*, verbose: bool = False) -> None:
+    """The log format of every gaitpref command and service: INFO, or DEBUG with ``verbose``."""
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+
+
+def exit_commands(
+    register: Callable[[typer.Typer], None], argv: list[str] | None = None, *, help: str
+) -> None:
+    """A service's ``python -m <package>.commands`` entry: the commands ``register`` adds to
+    ``gaitpref``, standalone as subcommands of one app described by ``help``, inside the error
+    boundary (:func:`exit_app`)."""
+    import typer
+
+    cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    register(cli)
+
+    def root() -> None:
+        pass
+
+    root.__doc__ = help
+    cli.callback()(root)  # subcommands even when ``register`` adds only one
+    exit_app(cli, argv)
+
+
+def exit_service(settings_cls: type[S], run: Callable[..., object]) -> None:
+    """A service's ``python -m`` module entry: ``run(settings=...)`` with ``settings_cls`` built
+    from the environment, logging at INFO, inside the error boundary; exits the process with the
+    :class:`ExitStatus`."""
+
+    def body() -> None:
+        settings = build_settings(settings_cls)
+        configure_logging()
+        run(settings=settings)
+
+    sys.exit(int(run_guarded(body)))

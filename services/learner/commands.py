@@ -19,27 +19,19 @@ the client commands (``show``, ``prefer``) take their defaults from the same set
 from __future__ import annotations
 
 import json
-import logging
 import signal
 import threading
 from typing import Annotated, Any
 
 import typer
 
-from shared.cli import build_settings
+from shared.cli import build_settings, configure_logging, exit_commands, given
 from shared.errors import InputError
 
 experiment_app = typer.Typer(
     name="experiment", help="Run and inspect preference experiments.", no_args_is_help=True,
     add_completion=False, pretty_exceptions_enable=False,
 )
-
-
-def _logging(verbose: bool) -> None:
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
 
 
 @experiment_app.command("run")
@@ -73,19 +65,14 @@ def experiment_run(
     from services.learner.experiment_node import run
     from services.learner.experiment_settings import ExperimentSettings
 
-    overrides: dict[str, Any] = {}
-    for name, value in (
-        ("experiment_id", experiment_id), ("redis_url", redis_url), ("broker_url", broker),
-        ("robot_id", robot_id), ("max_iterations", iterations),
-        ("n_per_iteration", n_per_iteration), ("random_seed", seed), ("learner", learner),
-        ("trial_steps", trial_steps), ("presolve_next", presolve_next),
-    ):
-        if value is not None:
-            overrides[name] = value
-    if connect:
-        overrides["zenoh"] = {"connect": connect}
+    overrides = given(
+        experiment_id=experiment_id, redis_url=redis_url, broker_url=broker, robot_id=robot_id,
+        max_iterations=iterations, n_per_iteration=n_per_iteration, random_seed=seed,
+        learner=learner, trial_steps=trial_steps, presolve_next=presolve_next,
+        zenoh={"connect": connect},
+    )
     settings = build_settings(ExperimentSettings, overrides)
-    _logging(verbose)
+    configure_logging(verbose=verbose)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
@@ -269,12 +256,8 @@ def register(app: typer.Typer) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m services.learner.commands``: the same commands, standalone, inside the
-    project's one error boundary (:func:`shared.cli.exit_app`)."""
-    from shared.cli import exit_app
-
-    cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    register(cli)
-    exit_app(cli, argv)
+    project's one error boundary."""
+    exit_commands(register, argv, help="gaitpref preference experiments.")
 
 
 if __name__ == "__main__":

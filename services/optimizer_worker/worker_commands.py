@@ -10,12 +10,12 @@ from __future__ import annotations
 import os
 import socket
 import sys
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
 from services.optimizer_worker.settings import WorkerSettings
-from shared.cli import build_settings
+from shared.cli import build_settings, exit_commands, given
 from shared.keys import SOLVE_QUEUE
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -76,13 +76,9 @@ def worker(
         os.environ.update({var: "1" for var in _THREAD_VARS})
         if sys.argv[1:2] == ["worker"]:
             os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
-    overrides: dict[str, Any] = {}
-    if concurrency is not None:
-        overrides["concurrency"] = concurrency
-    if broker is not None:
-        overrides["broker_url"] = broker
-    if result_backend is not None:
-        overrides["result_backend_url"] = result_backend
+    overrides = given(
+        concurrency=concurrency, broker_url=broker, result_backend_url=result_backend
+    )
     settings = build_settings(WorkerSettings, overrides)
     run(settings=settings, hostname=hostname)
 
@@ -94,17 +90,8 @@ def register(app: typer.Typer) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m services.optimizer_worker.worker_commands``: the same command, standalone,
-    inside the project's one error boundary (:func:`shared.cli.exit_app`)."""
-    from shared.cli import exit_app
-
-    cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    register(cli)
-
-    @cli.callback()
-    def _root() -> None:
-        """gaitpref optimizer worker."""
-
-    exit_app(cli, argv)
+    inside the project's one error boundary."""
+    exit_commands(register, argv, help="gaitpref optimizer worker.")
 
 
 if __name__ == "__main__":

@@ -463,16 +463,9 @@ def run(*, settings: BridgeSettings, stop: threading.Event | None = None) -> Non
 def main() -> None:
     """``python -m services.robot_bridge.bridge``: settings from the environment, inside the
     project's one error boundary (exit status :class:`shared.cli.ExitStatus`)."""
-    import sys
+    from shared.cli import exit_service
 
-    from shared.cli import build_settings, run_guarded
-
-    def body() -> None:
-        settings = build_settings(BridgeSettings)
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        run(settings=settings)
-
-    sys.exit(int(run_guarded(body)))
+    exit_service(BridgeSettings, run)
 
 
 if __name__ == "__main__":

@@ -7,70 +7,52 @@ Every option also comes from the environment (``GAITPREF_BRIDGE_*`` and
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
 from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
-from shared.cli import build_settings
+from shared.cli import build_settings, configure_logging, exit_commands, given
 
-
-def _given(**options: Any) -> dict[str, Any]:
-    """The command-line options the user gave (not None, not an empty list): settings overrides."""
-    return {k: v for k, v in options.items() if v is not None and v != []}
-
-
-def _zenoh_given(**options: Any) -> dict[str, Any]:
-    """``{"zenoh": {...}}`` for the zenoh options the user gave (nothing if none)."""
-    given = _given(**options)
-    return {"zenoh": given} if given else {}
-
-
-def _logging(verbose: bool) -> None:
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+#: The zenoh endpoint options of ``bridge`` and ``sim-robot``.
+Listen = Annotated[
+    list[str] | None, typer.Option("--listen", help="zenoh endpoint to listen on (repeat)")
+]
+Connect = Annotated[
+    list[str] | None, typer.Option("--connect", help="zenoh endpoint to connect to (repeat)")
+]
+Verbose = Annotated[bool, typer.Option("--verbose", "-v")]
 
 
 def bridge(
     robot_id: Annotated[str | None, typer.Option("--robot-id", help="robot to serve")] = None,
-    listen: Annotated[
-        list[str] | None, typer.Option("--listen", help="zenoh endpoint to listen on (repeat)")
-    ] = None,
-    connect: Annotated[
-        list[str] | None, typer.Option("--connect", help="zenoh endpoint to connect to (repeat)")
-    ] = None,
+    listen: Listen = None,
+    connect: Connect = None,
     watchdog_s: Annotated[
         float | None, typer.Option("--watchdog-s", help="abort after this telemetry silence [s]")
     ] = None,
     model_id: Annotated[
         str | None, typer.Option("--model-id", help="robot model id (default: ask the robot)")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Verbose = False,
 ) -> None:
     """Run the robot bridge: relays gaits and trial control, summarizes trials, enforces safety."""
     from services.robot_bridge.bridge import run
 
-    overrides = _given(
+    overrides = given(
         robot_id=robot_id, watchdog_timeout_s=watchdog_s, robot_model_id=model_id,
-        **_zenoh_given(listen=listen, connect=connect),
+        zenoh={"listen": listen, "connect": connect},
     )
     settings = build_settings(BridgeSettings, overrides)
-    _logging(verbose)
+    configure_logging(verbose=verbose)
     run(settings=settings)
 
 
 def sim_robot(
     robot_id: Annotated[str | None, typer.Option("--robot-id", help="robot id to announce")] = None,
-    listen: Annotated[
-        list[str] | None, typer.Option("--listen", help="zenoh endpoint to listen on (repeat)")
-    ] = None,
-    connect: Annotated[
-        list[str] | None, typer.Option("--connect", help="zenoh endpoint to connect to (repeat)")
-    ] = None,
+    listen: Listen = None,
+    connect: Connect = None,
     real_time_factor: Annotated[
         float | None,
         typer.Option("--real-time-factor", min=0.0, help="1 = real time, 0 = as fast as possible"),
@@ -78,19 +60,17 @@ def sim_robot(
     spring_feet: Annotated[
         bool | None, typer.Option("--spring-feet/--rigid-feet", help="AMBER3M-SF compliance")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Verbose = False,
 ) -> None:
     """Run the simulated AMBER-3M controller (1 kHz hybrid dynamics, same protocol as hardware)."""
     from services.robot_bridge.sim_robot import run
 
-    overrides = _given(
+    overrides = given(
         robot_id=robot_id, real_time_factor=real_time_factor,
-        **_zenoh_given(listen=listen, connect=connect),
+        zenoh={"listen": listen, "connect": connect}, sim={"spring_feet": spring_feet},
     )
-    if spring_feet is not None:
-        overrides["sim"] = {"spring_feet": spring_feet}
     settings = build_settings(SimRobotSettings, overrides)
-    _logging(verbose)
+    configure_logging(verbose=verbose)
     run(settings=settings)
 
 
@@ -144,7 +124,7 @@ def robot_trial(
         )
     # a client of the bridge's router, like the robot-side controller
     robot = build_settings(
-        SimRobotSettings, _given(robot_id=robot_id, **_zenoh_given(connect=connect))
+        SimRobotSettings, given(robot_id=robot_id, zenoh={"connect": connect})
     )
     if robot_id is None:
         robot_id = build_settings(BridgeSettings).robot_id
@@ -175,12 +155,8 @@ def register(app: typer.Typer) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m services.robot_bridge.commands``: the same commands, standalone, inside the
-    project's one error boundary (:func:`shared.cli.exit_app`)."""
-    from shared.cli import exit_app
-
-    cli = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    register(cli)
-    exit_app(cli, argv)
+    project's one error boundary."""
+    exit_commands(register, argv, help="gaitpref robot bridge and simulated robot.")
 
 
 if __name__ == "__main__":

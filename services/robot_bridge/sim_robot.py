@@ -397,16 +397,9 @@ def run(*, settings: SimRobotSettings, stop: threading.Event | None = None) -> N
 def main() -> None:
     """``python -m services.robot_bridge.sim_robot``: settings from the environment, inside the
     project's one error boundary (exit status :class:`shared.cli.ExitStatus`)."""
-    import sys
+    from shared.cli import exit_service
 
-    from shared.cli import build_settings, run_guarded
-
-    def body() -> None:
-        settings = build_settings(SimRobotSettings)
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        run(settings=settings)
-
-    sys.exit(int(run_guarded(body)))
+    exit_service(SimRobotSettings, run)
 
 
 if __name__ == "__main__":

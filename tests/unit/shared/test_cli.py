@@ -9,7 +9,15 @@ import typer
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from shared.cli import ExitStatus, build_settings, run_app, run_guarded
+from shared.cli import (
+    ExitStatus,
+    build_settings,
+    exit_commands,
+    exit_service,
+    given,
+    run_app,
+    run_guarded,
+)
 from shared.errors import GaitprefError, InputError, ServiceUnavailableError, WorkFailedError
 from shared.zenoh_settings import ZenohSettings, service_defaults
 
@@ -108,3 +116,48 @@ def test_run_app_usage_errors_print_usage_and_exit_2(
         assert "Usage:" in err and "Traceback" not in err
     assert run_app(_app(), ["count", "--n", "0"]) is ExitStatus.USAGE
     assert "GAITPREF_CLITEST_TIMEOUT_S" in capsys.readouterr().err
+
+
+def test_given_keeps_only_the_options_given_nested_groups_included() -> None:
+    assert given(a=None, b=[], c=0, d=False, e=["x"]) == {"c": 0, "d": False, "e": ["x"]}
+    assert given(zenoh={"listen": None, "connect": []}) == {}
+    assert given(zenoh={"listen": None, "connect": ["tcp/127.0.0.1:1"]}) == {
+        "zenoh": {"connect": ["tcp/127.0.0.1:1"]}
+    }
+    overrides = given(timeout_s=2.0, zenoh={"connect": ["tcp/127.0.0.1:1"]})
+    assert build_settings(_Settings, overrides).zenoh.connect == ["tcp/127.0.0.1:1"]
+
+
+def test_exit_commands_runs_one_registered_command_as_a_subcommand(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    def register(app: typer.Typer) -> None:
+        @app.command("hello")
+        def hello() -> None:
+            raise WorkFailedError("nope")
+
+    with pytest.raises(SystemExit) as exit_info:
+        exit_commands(register, ["hello"], help="test app")
+    assert exit_info.value.code == ExitStatus.FAILED
+    assert "failed: nope" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        exit_commands(register, ["--help"], help="test app")
+    assert exit_info.value.code == ExitStatus.OK
+    assert "test app" in capsys.readouterr().out
+
+
+def test_exit_service_refuses_invalid_environment_settings_in_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+) -> None:
+    ran: list[object] = []
+    monkeypatch.setenv("GAITPREF_CLITEST_TIMEOUT_S", "-1")
+    with pytest.raises(SystemExit) as exit_info:
+        exit_service(_Settings, lambda *, settings: ran.append(settings))
+    assert exit_info.value.code == ExitStatus.USAGE
+    assert "GAITPREF_CLITEST_TIMEOUT_S" in capsys.readouterr().err
+    assert ran == []
+    monkeypatch.setenv("GAITPREF_CLITEST_TIMEOUT_S", "3")
+    with pytest.raises(SystemExit) as exit_info:
+        exit_service(_Settings, lambda *, settings: ran.append(settings))
+    assert exit_info.value.code == ExitStatus.OK
+    assert [s.timeout_s for s in ran] == [3.0]  # type: ignore[attr-defined]
