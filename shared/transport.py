@@ -1,5 +1,6 @@
 """zenoh plumbing shared by every service: session config, QoS publishers, payload parsing,
-the blocking protocol-client base (:class:`JsonInbox`) and :func:`serve`."""
+the rejections of a robot-protocol node (:class:`Rejections`), the blocking protocol-client base
+(:class:`JsonInbox`) and :func:`serve`."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from shared.schemas.bridge import ErrorReport
+from shared.schemas.bridge import ErrorReport, clip_reason
 from shared.zenoh_settings import ZenohSettings
 
 if TYPE_CHECKING:
@@ -174,6 +175,80 @@ def error_report(
         payload_excerpt=repr(payload[:200]),
         t_unix_s=time.time(),
     )
+
+
+def sample_payload(sample: Any) -> bytes:
+    """The bytes of a received zenoh ``sample`` (``b""`` if it has no readable payload: such a
+    sample is itself malformed)."""
+    try:
+        return bytes(sample.payload.to_bytes())
+    except Exception:  # whatever zenoh raises, the payload is unreadable
+        return b""
+
+
+class Rejections:
+    """The messages one node of the robot protocol (the bridge or the robot's controller)
+    rejects: each is clipped to a reason, logged, counted and published as an
+    :class:`ErrorReport` on the node's ``errors`` key. Its handlers run inside :meth:`guard`
+    and parse their payloads with :meth:`parse`, so no payload can crash the node.
+
+    Args:
+        robot_id: the robot the node serves.
+        source: ``"bridge"`` or ``"robot"`` (the reports' ``source``).
+        log: the node's logger.
+    """
+
+    def __init__(
+        self, *, robot_id: str, source: Literal["bridge", "robot"], log: logging.Logger
+    ) -> None:
+        self.robot_id = robot_id
+        self.source: Literal["bridge", "robot"] = source
+        self.log = log
+        #: The publisher of the node's ``errors`` key (set when the node starts).
+        self.publisher: Any = None
+        #: Messages rejected so far.
+        self.count = 0
+
+    def reject(
+        self, key: str, reason: str, payload: bytes = b"", trial_id: str | None = None
+    ) -> None:
+        """Log and publish the rejection of ``payload`` received on ``key``."""
+        self.count += 1
+        reason = clip_reason(reason)
+        self.log.warning("rejected message on %s: %s", key, reason)
+        report = error_report(
+            robot_id=self.robot_id, source=self.source, key_expr=key, reason=reason,
+            payload=payload, trial_id=trial_id,
+        )
+        self.publisher.put(report.model_dump_json())
+
+    def guard(self, fn: Callable[[zenoh.Sample], None]) -> Callable[[Any], None]:
+        """Wrap a handler: any failure becomes a logged, published rejection, never a crash."""
+
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                fn(sample)
+            except Exception as exc:  # the node must outlive any payload
+                self.reject(str(sample.key_expr), describe_error(exc), sample_payload(sample))
+
+        return handler
+
+    def parse(
+        self, model: type[M], sample: zenoh.Sample, *,
+        on_malformed: Callable[[bytes, str], None] | None = None,
+    ) -> tuple[M, bytes] | None:
+        """``(message, payload)`` of ``sample`` validated against ``model``; None once a
+        malformed payload is rejected (after ``on_malformed(payload, reason)``, e.g. the fail-safe
+        emergency stop of a malformed ``estop``)."""
+        payload = sample_payload(sample)
+        try:
+            return parse_json(model, payload), payload
+        except ValueError as exc:
+            reason = describe_error(exc)
+            if on_malformed is not None:
+                on_malformed(payload, reason)
+            self.reject(str(sample.key_expr), reason, payload)
+            return None
 
 
 def undeclare_all(entities: list[Any], *, timeout_s: float = 2.0) -> None:

@@ -50,10 +50,11 @@ from shared.schemas.bridge import (
     decode_telemetry,
 )
 from shared.transport import (
+    Rejections,
     describe_error,
-    error_report,
     parse_json,
     reliable_publisher,
+    sample_payload,
     undeclare_all,
 )
 
@@ -119,7 +120,7 @@ class Bridge:
         self.robot_alive = False
         self.trial: Trial | None = None
         self.finished: list[TrialSummary] = []
-        self.rejected = 0
+        self.rejections = Rejections(robot_id=self.robot_id, source="bridge", log=log)
         self._lock = threading.RLock()
         self._closed = threading.Event()
         self._entities: list[Any] = []
@@ -136,6 +137,7 @@ class Bridge:
         self._pub_state = reliable_publisher(s, k[keys.TRIAL_STATE_LEAF])
         self._pub_summary = reliable_publisher(s, k[keys.TRIAL_SUMMARY_LEAF])
         self._pub_err = reliable_publisher(s, k[keys.ERRORS_LEAF])
+        self.rejections.publisher = self._pub_err
         self._entities += [
             self._pub_robot_gait, self._pub_robot_ctl, self._pub_heartbeat, self._pub_state,
             self._pub_summary, self._pub_err,
@@ -148,10 +150,10 @@ class Bridge:
             keys.ROBOT_STATUS_LEAF: self._on_status,
         }
         for leaf, fn in handlers.items():
-            self._entities.append(s.declare_subscriber(k[leaf], self._guard(leaf, fn)))
+            self._entities.append(s.declare_subscriber(k[leaf], self.rejections.guard(fn)))
         self._entities.append(
             s.liveliness().declare_subscriber(
-                k[keys.ALIVE_ROBOT_LEAF], self._guard(keys.ALIVE_ROBOT_LEAF, self._on_alive),
+                k[keys.ALIVE_ROBOT_LEAF], self.rejections.guard(self._on_alive),
                 history=True,
             )
         )
@@ -200,28 +202,10 @@ class Bridge:
         return None
 
     # ---- helpers ---------------------------------------------------------------------------
-    def _guard(self, leaf: str, fn: Callable[[zenoh.Sample], None]) -> Callable[[Any], None]:
-        """Wrap a handler: any failure becomes a logged, published rejection, never a crash."""
-
-        def handler(sample: zenoh.Sample) -> None:
-            try:
-                fn(sample)
-            except Exception as exc:  # the bridge must outlive any payload
-                self._reject(str(sample.key_expr), describe_error(exc), _payload(sample))
-
-        return handler
-
-    def _reject(
-        self, key: str, reason: str, payload: bytes = b"", trial_id: str | None = None
-    ) -> None:
-        self.rejected += 1
-        reason = clip_reason(reason)
-        log.warning("rejected message on %s: %s", key, reason)
-        report = error_report(
-            robot_id=self.robot_id, source="bridge", key_expr=key, reason=reason,
-            payload=payload, trial_id=trial_id,
-        )
-        self._pub_err.put(report.model_dump_json())
+    @property
+    def rejected(self) -> int:
+        """Messages the bridge rejected so far."""
+        return self.rejections.count
 
     def _state(self, trial_id: str, state: TrialStateName, reason: str = "") -> None:
         msg = TrialState(robot_id=self.robot_id, trial_id=trial_id, state=state, reason=reason)
@@ -229,17 +213,15 @@ class Bridge:
 
     # ---- learner side ----------------------------------------------------------------------
     def _on_gait(self, sample: zenoh.Sample) -> None:
-        payload = _payload(sample)
-        key = str(sample.key_expr)
-        try:
-            cmd = parse_json(GaitCommand, payload)
-        except ValueError as exc:
-            self._reject(key, describe_error(exc), payload)
+        parsed = self.rejections.parse(GaitCommand, sample)
+        if parsed is None:
             return
+        cmd, payload = parsed
+        key = str(sample.key_expr)
         with self._lock:
             refusal = self._refusal(cmd)
             if refusal:
-                self._reject(key, refusal, payload, cmd.trial_id)
+                self.rejections.reject(key, refusal, payload, cmd.trial_id)
                 self._state(cmd.trial_id, "refused", refusal)
                 return
             self.trial = Trial(command=cmd)
@@ -263,18 +245,11 @@ class Bridge:
         return ""
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        payload = _payload(sample)
-        key = str(sample.key_expr)
-        try:
-            ctl = parse_json(TrialControl, payload)
-        except ValueError as exc:
-            if asks_for_estop(payload):  # fail safe: a malformed estop still stops the robot
-                reason = clip_reason(f"malformed estop relayed: {describe_error(exc)}")
-                self._pub_robot_ctl.put(TrialControl(command="estop", reason=reason)
-                                        .model_dump_json())
-                log.warning("emergency stop (malformed request): %s", reason)
-            self._reject(key, describe_error(exc), payload)
+        parsed = self.rejections.parse(TrialControl, sample, on_malformed=self._malformed_estop)
+        if parsed is None:
             return
+        ctl, payload = parsed
+        key = str(sample.key_expr)
         if ctl.command == "estop":
             self._pub_robot_ctl.put(payload)  # first, before any bookkeeping
             log.warning("emergency stop: %s", ctl.reason or "(no reason given)")
@@ -283,14 +258,14 @@ class Bridge:
             trial = self.trial
             known = trial is not None and ctl.trial_id in (None, trial.command.trial_id)
             if trial is None or not known:
-                self._reject(
+                self.rejections.reject(
                     key, f"unknown trial {ctl.trial_id!r}: send its gait first", payload,
                     ctl.trial_id,
                 )
                 return
             if ctl.command == "start":
                 if trial.state != "accepted" or not trial.loaded or trial.started_at is not None:
-                    self._reject(
+                    self.rejections.reject(
                         key, f"trial {trial.command.trial_id!r} is not startable (state "
                         f"{trial.state}, loaded {trial.loaded})", payload, ctl.trial_id,
                     )
@@ -298,28 +273,36 @@ class Bridge:
                 trial.started_at = self.clock()
         self._pub_robot_ctl.put(payload)
 
+    def _malformed_estop(self, payload: bytes, problem: str) -> None:
+        """Fail safe: a malformed ``control`` or ``estop`` that asks for an estop still stops."""
+        if asks_for_estop(payload):
+            reason = clip_reason(f"malformed estop relayed: {problem}")
+            self._pub_robot_ctl.put(TrialControl(command="estop", reason=reason).model_dump_json())
+            log.warning("emergency stop (malformed request): %s", reason)
+
     def _on_estop(self, sample: zenoh.Sample) -> None:
         """``estop``: the emergency stop of the learner or an operator (the router's ACL lets
         operators publish here, never on ``control``); any other command is refused."""
-        payload = _payload(sample)
+        payload = sample_payload(sample)
         try:
             ctl = parse_json(TrialControl, payload)
         except ValueError:
             ctl = None  # malformed: _on_control relays it if it asks for an estop, and reports
         if ctl is not None and ctl.command != "estop":
-            self._reject(str(sample.key_expr),
-                         f"command {ctl.command!r} on estop: only estop is accepted here (start "
-                         "and stop go on control)", payload, ctl.trial_id)
+            self.rejections.reject(
+                str(sample.key_expr), f"command {ctl.command!r} on estop: only estop is accepted "
+                "here (start and stop go on control)", payload, ctl.trial_id,
+            )
             return
         self._on_control(sample)
 
     # ---- robot side ------------------------------------------------------------------------
     def _on_telemetry(self, sample: zenoh.Sample) -> None:
-        payload = _payload(sample)
+        payload = sample_payload(sample)
         try:
             batch = decode_telemetry(payload)
         except InputError as exc:
-            self._reject(str(sample.key_expr), str(exc), payload)
+            self.rejections.reject(str(sample.key_expr), str(exc), payload)
             return
         with self._lock:
             trial = self.trial
@@ -333,12 +316,10 @@ class Bridge:
                 self._finish(trial, trial.ending[0], trial.ending[1])
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        payload = _payload(sample)
-        try:
-            status = parse_json(RobotStatus, payload)
-        except ValueError as exc:
-            self._reject(str(sample.key_expr), describe_error(exc), payload)
+        parsed = self.rejections.parse(RobotStatus, sample)
+        if parsed is None:
             return
+        status = parsed[0]
         with self._lock:
             if self.settings.robot_model_id is None:
                 self.robot_model_id = status.model_id
@@ -444,13 +425,6 @@ class Bridge:
                         f"telemetry stopped for {now - trial.last_frame_at:.3f} s "
                         f"(> {self.settings.watchdog_timeout_s} s)",
                     )
-
-
-def _payload(sample: Any) -> bytes:
-    try:
-        return bytes(sample.payload.to_bytes())
-    except Exception:  # a sample without a readable payload is itself malformed
-        return b""
 
 
 def run(*, settings: BridgeSettings, stop: threading.Event | None = None) -> None:

@@ -14,7 +14,6 @@ that fails validation but asks for ``estop`` still stops the trial (fail safe).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import threading
 import time
@@ -43,9 +42,7 @@ from shared.schemas.bridge import (
     encode_telemetry,
 )
 from shared.transport import (
-    describe_error,
-    error_report,
-    parse_json,
+    Rejections,
     reliable_publisher,
     telemetry_publisher,
     undeclare_all,
@@ -150,6 +147,7 @@ class SimRobot:
         self._estop = threading.Event()
         self._closed = threading.Event()
         self._entities: list[Any] = []
+        self.rejections = Rejections(robot_id=rid, source="robot", log=log)
         self.trials_run = 0
         self.watchdog = SupervisionWatchdog(timeout_s=settings.supervision_timeout_s)
         #: The last status published (for tests and health checks).
@@ -161,14 +159,16 @@ class SimRobot:
         self._pub_tel = telemetry_publisher(s, k[keys.ROBOT_TELEMETRY_LEAF])
         self._pub_status = reliable_publisher(s, k[keys.ROBOT_STATUS_LEAF])
         self._pub_err = reliable_publisher(s, k[keys.ERRORS_LEAF])
+        self.rejections.publisher = self._pub_err
         self._entities += [self._pub_tel, self._pub_status, self._pub_err]
         for leaf, fn in ((keys.ROBOT_GAIT_LEAF, self._on_gait),
                          (keys.ROBOT_CONTROL_LEAF, self._on_control),
                          (keys.ROBOT_HEARTBEAT_LEAF, self._on_heartbeat)):
-            self._entities.append(s.declare_subscriber(k[leaf], self._guard(fn)))
+            self._entities.append(s.declare_subscriber(k[leaf], self.rejections.guard(fn)))
         self._entities.append(
             s.liveliness().declare_subscriber(
-                k[keys.ALIVE_BRIDGE_LEAF], self._guard(self._on_bridge_alive), history=True
+                k[keys.ALIVE_BRIDGE_LEAF], self.rejections.guard(self._on_bridge_alive),
+                history=True,
             )
         )
         self._entities.append(s.declare_queryable(k[keys.ROBOT_INFO_LEAF], self._on_info))
@@ -206,60 +206,33 @@ class SimRobot:
         return self._thread is not None and self._thread.is_alive()
 
     # ---- handlers (thin) -------------------------------------------------------------------
-    def _guard(self, fn: Callable[[zenoh.Sample], None]) -> Callable[[Any], None]:
-        """Wrap a handler: any failure becomes a logged, published rejection, never a crash."""
-
-        def handler(sample: zenoh.Sample) -> None:
-            try:
-                fn(sample)
-            except Exception as exc:  # the controller must outlive any payload
-                payload = b""
-                with contextlib.suppress(Exception):
-                    payload = bytes(sample.payload.to_bytes())
-                self._reject(str(sample.key_expr), describe_error(exc), payload)
-
-        return handler
-
-    def _reject(self, key: str, reason: str, payload: bytes, trial_id: str | None = None) -> None:
-        reason = clip_reason(reason)
-        log.warning("rejected message on %s: %s", key, reason)
-        report = error_report(
-            robot_id=self.settings.robot_id, source="robot", key_expr=key, reason=reason,
-            payload=payload, trial_id=trial_id,
-        )
-        self._pub_err.put(report.model_dump_json())
-
     def _on_gait(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        key = str(sample.key_expr)
-        try:
-            cmd = parse_json(GaitCommand, payload)
-        except ValueError as exc:
-            self._reject(key, describe_error(exc), payload)
+        parsed = self.rejections.parse(GaitCommand, sample)
+        if parsed is None:
             return
+        cmd, payload = parsed
+        key = str(sample.key_expr)
         if cmd.model_id != self.sim.model_id:
-            self._reject(
+            self.rejections.reject(
                 key, f"gait for model {cmd.model_id!r}, this robot is {self.sim.model_id!r}",
                 payload, cmd.trial_id,
             )
             return
         with self._lock:
             if self.running:
-                self._reject(key, "a trial is running: stop it first", payload, cmd.trial_id)
+                self.rejections.reject(
+                    key, "a trial is running: stop it first", payload, cmd.trial_id
+                )
                 return
             self._loaded = cmd
         self._status("loaded", trial_id=cmd.trial_id)
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        key = str(sample.key_expr)
-        try:
-            ctl = parse_json(TrialControl, payload)
-        except ValueError as exc:
-            if asks_for_estop(payload):  # fail safe: a malformed estop still stops
-                self._estop.set()
-            self._reject(key, describe_error(exc), payload)
+        parsed = self.rejections.parse(TrialControl, sample, on_malformed=self._malformed_estop)
+        if parsed is None:
             return
+        ctl, payload = parsed
+        key = str(sample.key_expr)
         if ctl.command == "estop":
             self._estop.set()  # acted on at the next control period, whatever the trial id
             if not self.running:
@@ -272,16 +245,16 @@ class SimRobot:
         with self._lock:
             cmd = self._loaded
             if self.running:
-                self._reject(key, "a trial is already running", payload, ctl.trial_id)
+                self.rejections.reject(key, "a trial is already running", payload, ctl.trial_id)
                 return
             if cmd is None or (ctl.trial_id is not None and ctl.trial_id != cmd.trial_id):
-                self._reject(
+                self.rejections.reject(
                     key, f"no gait loaded for trial {ctl.trial_id!r}: send robot/gait first",
                     payload, ctl.trial_id,
                 )
                 return
             if not self.watchdog.bridge_alive:
-                self._reject(
+                self.rejections.reject(
                     key, "no bridge supervises this robot (its liveliness token alive/bridge "
                     "is absent): start trials through the bridge", payload, ctl.trial_id,
                 )
@@ -295,14 +268,15 @@ class SimRobot:
             )
             self._thread.start()
 
+    def _malformed_estop(self, payload: bytes, _problem: str) -> None:
+        """Fail safe: a malformed ``control`` that asks for an estop still stops."""
+        if asks_for_estop(payload):
+            self._estop.set()
+
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        try:
-            beat = parse_json(BridgeHeartbeat, payload)
-        except ValueError as exc:
-            self._reject(str(sample.key_expr), describe_error(exc), payload)
-            return
-        self.watchdog.beat(beat.trial_id, self.clock())
+        parsed = self.rejections.parse(BridgeHeartbeat, sample)
+        if parsed is not None:
+            self.watchdog.beat(parsed[0].trial_id, self.clock())
 
     def _on_bridge_alive(self, sample: zenoh.Sample) -> None:
         import zenoh

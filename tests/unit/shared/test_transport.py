@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import socket
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pydantic import SecretStr
@@ -78,3 +79,62 @@ def test_tls_router_listens_with_its_certificate_client_connects_with_its_own(
     assert _get(client, f"{tls}/connect_private_key") == str(key)
     assert _get(client, f"{tls}/enable_mtls") is True  # else the client sends no certificate
     assert _get(client, f"{tls}/listen_certificate") is None
+
+
+def test_rejections_parse_guard_and_report_on_a_real_session() -> None:
+    import logging
+    import threading
+    import time
+
+    from shared.schemas.bridge import ErrorReport, TrialControl
+    from shared.transport import Rejections, reliable_publisher, undeclare_all
+
+    endpoint = f"tcp/127.0.0.1:{_closed_port()}"
+    reports: list[ErrorReport] = []
+    parsed: list[TrialControl] = []
+    malformed: list[tuple[bytes, str]] = []
+    got = threading.Event()
+    rejections = Rejections(robot_id="r1", source="robot", log=logging.getLogger("test"))
+
+    def on_control(sample: Any) -> None:
+        try:
+            out = rejections.parse(
+                TrialControl, sample, on_malformed=lambda p, why: malformed.append((p, why))
+            )
+            if out is not None:
+                parsed.append(out[0])
+                if out[0].command == "stop":
+                    raise RuntimeError("handler failed")
+        finally:
+            got.set()
+
+    def on_error(sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        reports.append(ErrorReport.model_validate_json(payload))
+
+    with open_session(ZenohSettings(mode="peer", listen=[endpoint])) as session:
+        entities = [reliable_publisher(session, "test/r1/errors")]
+        rejections.publisher = entities[0]
+        entities.append(session.declare_subscriber("test/r1/errors", on_error))
+        entities.append(
+            session.declare_subscriber("test/r1/control", rejections.guard(on_control))
+        )
+        pub = reliable_publisher(session, "test/r1/control")
+        entities.append(pub)
+        for payload in ('{"command": "estop", "bogus": 1}',
+                        TrialControl(command="start").model_dump_json(),
+                        TrialControl(command="stop").model_dump_json()):
+            got.clear()
+            pub.put(payload)
+            assert got.wait(5.0), payload
+        deadline = time.monotonic() + 5.0
+        while len(reports) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        undeclare_all(entities)
+    assert [c.command for c in parsed] == ["start", "stop"]
+    assert len(malformed) == 1 and b"estop" in malformed[0][0] and "bogus" in malformed[0][1]
+    assert rejections.count == 2
+    assert [r.source for r in reports] == ["robot", "robot"]
+    assert "bogus" in reports[0].reason and "estop" in reports[0].payload_excerpt
+    assert reports[1].reason == "RuntimeError: handler failed"
+    assert all(r.key_expr == "test/r1/control" for r in reports)
