@@ -34,7 +34,12 @@ trajectory), never from the NLP's constraint values, with the project's two simu
    perturbed runs: a push's effect decays by ``max |lambda|`` per step (below 0.9 on the gaits
    measured) and a jittered touchdown either slips at once or not at all.
 
-Cost (measured, ``benchmarks/solve_bench.py``): ``GaitCertificate.wall_time_s``, a few seconds
+Budget: the solver passes ``deadline`` (its wall-time deadline plus
+``solver.CERTIFY_GRACE_S``); no simulation starts past it, and a check that did not run fails
+("not run: ..."), so a certificate on an overloaded worker ends as an uncertified result
+rather than at the Celery task's hard time limit.
+
+Cost (measured, ``benchmarks/certify_bench.py``): ``GaitCertificate.wall_time_s``, a few seconds
 per gait, most of it the 30 + 10 simulated steps of (1) and (2) and the 40 steps at 1 kHz.
 """
 
@@ -72,6 +77,7 @@ FloatArray = npt.NDArray[np.float64]
 FRICTION_TOLERANCE = 1e-4
 #: Slack on the smallest normal force [N].
 FORCE_TOLERANCE_N = 1e-3
+_OUT_OF_TIME = "not run: the solve's wall-time budget ran out"
 
 
 @dataclass(frozen=True)
@@ -170,6 +176,7 @@ def certify_gait(
     mu_design: float | None = None,
     config: CertifyOptions | None = None,
     rules: PhysicalRules = RULES,
+    deadline: float | None = None,
 ) -> tuple[GaitCertificate, Stability]:
     """Certify one gait (see the module docstring for each check).
 
@@ -182,6 +189,9 @@ def certify_gait(
             fraction of ``mu``).
         config: what is asked (:class:`CertifyOptions`).
         rules: the physical rules (design hip height).
+        deadline: ``time.perf_counter()`` past which no further simulation is started (the
+            solve's wall-time budget; the Celery task's hard limit lies beyond it): a check not
+            run fails with "not run: out of time". None: no limit.
 
     Returns:
         The certificate and the Poincare stability it computed (the solver reports it in
@@ -214,16 +224,23 @@ def certify_gait(
         v = value if not report.fell else float("nan")
         return CertificateCheck.of(v, "<=", cfg.drift_tolerance, "-", f"{walked}{fell}")
 
+    def out_of_time() -> bool:
+        return deadline is not None and time.perf_counter() > deadline
+
     # (2) Poincare, along the walk's post-impact states
     stability: Stability
-    try:
-        stability = verify.stability_of(
-            ctrl, result.x0, nominal_step_time_s=T,
-            walked=[s.x_plus for s in done if s.x_plus is not None],
-        )
-    except (InputError, np.linalg.LinAlgError) as exc:
+    if out_of_time():
         stability = Stability(eigenvalues_abs=[], max_abs_eigenvalue=None, stable=False,
-                              message=f"return map failed: {exc}")
+                              message=_OUT_OF_TIME)
+    else:
+        try:
+            stability = verify.stability_of(
+                ctrl, result.x0, nominal_step_time_s=T,
+                walked=[s.x_plus for s in done if s.x_plus is not None],
+            )
+        except (InputError, np.linalg.LinAlgError) as exc:
+            stability = Stability(eigenvalues_abs=[], max_abs_eigenvalue=None, stable=False,
+                                  message=f"return map failed: {exc}")
     poincare = CertificateCheck.of(stability.max_abs_eigenvalue, "<", 1.0, "-",
                                    stability.message)
 
@@ -286,12 +303,17 @@ def certify_gait(
     late = CertificateCheck.of(late_v, "<=", mu, "-", f"touchdown {ms} late; {timing_note}")
 
     # (6, 7) the 1 kHz robot simulator
-    nominal = replay(result, params, n_steps=cfg.robot_sim_steps, epsilon=options.epsilon)
+    not_run = ReplayOutcome(0, True, _OUT_OF_TIME, float("nan"))
+    nominal = not_run if out_of_time() else replay(
+        result, params, n_steps=cfg.robot_sim_steps, epsilon=options.epsilon
+    )
     push = Perturbation(kind="push", start_s=cfg.push_start_step * T,
                         duration_s=cfg.push_duration_s, force_n=cfg.push_force_n)
-    pushed = replay(result, params, n_steps=cfg.perturbed_steps, epsilon=options.epsilon,
-                    perturbations=[push])
-    jittered = replay(
+    pushed = not_run if out_of_time() else replay(
+        result, params, n_steps=cfg.perturbed_steps, epsilon=options.epsilon,
+        perturbations=[push],
+    )
+    jittered = not_run if out_of_time() else replay(
         result, params, n_steps=cfg.perturbed_steps, epsilon=options.epsilon,
         sim_options=SimOptions(touchdown_jitter_s=cfg.jitter_s, jitter_seed=cfg.jitter_seed),
     )

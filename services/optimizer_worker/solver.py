@@ -93,6 +93,9 @@ OBJECTIVE_SCALING = 10.0
 WARM_MAX_ITER = 150
 #: Mesh of the coarse solve a cold solve starts from (see ``GaitSolver._cold_solve``).
 COARSE_NODES = 10
+#: The certificate starts no simulation later than this past the solve's deadline
+#: (``max_wall_time_s``): the workers' Celery hard limit is the solve limit + 8 s [s].
+CERTIFY_GRACE_S = 6.0
 #: ``SolverOptions.mu_design = None`` means this fraction of the model's ``mu``.
 DEFAULT_MU_DESIGN_FRACTION = RULES.mu_design_fraction
 
@@ -390,7 +393,8 @@ class GaitSolver:
 
         def certified(r: GaitResult) -> GaitResult:
             cert, stability = certify_gait(
-                r, self.params, options=self.options, mu_design=self.mu_design
+                r, self.params, options=self.options, mu_design=self.mu_design,
+                deadline=deadline + CERTIFY_GRACE_S,
             )
             return r.model_copy(update={"certificate": cert, "stability": stability})
 

@@ -4,6 +4,7 @@ success, and the paper's released gaits certified like ours (information, not pa
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -163,6 +164,19 @@ def test_a_failed_check_names_itself(astar: GaitResult) -> None:
     assert drift_failed(cert)
     assert any(f.startswith("drift_step_time") for f in cert.failures)
     assert cert.robot_sim_nominal_steps.passed
+
+
+def test_a_certificate_out_of_time_runs_no_further_simulation(astar: GaitResult) -> None:
+    cert, stability = certify_gait(
+        astar, PARAMS, options=SolverOptions(), deadline=time.perf_counter(),
+        config=CertifyOptions(drift_steps=2),
+    )
+    assert not cert.certified
+    assert stability.max_abs_eigenvalue is None and "budget ran out" in stability.message
+    for check in (cert.robot_sim_nominal_steps, cert.robot_sim_push_steps,
+                  cert.robot_sim_jitter_steps):
+        assert not check.passed and "budget ran out" in check.detail
+    assert cert.drift_step_time.passed  # what ran before the deadline is reported
 
 
 def test_certification_can_only_be_switched_off_explicitly() -> None:
