@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 from services.robot_bridge.settings import BridgeSettings
 from services.robot_bridge.summary import TelemetryLog, TrialMetrics, summarize
 from shared import keys
+from shared.cli import exit_service
 from shared.errors import InputError
 from shared.robot_model import AmberParams, build_pinocchio_model
 from shared.schemas.bridge import (
@@ -55,6 +56,7 @@ from shared.transport import (
     parse_json,
     reliable_publisher,
     sample_payload,
+    serve,
     undeclare_all,
 )
 
@@ -429,16 +431,12 @@ class Bridge:
 
 def run(*, settings: BridgeSettings, stop: threading.Event | None = None) -> None:
     """Open a session and run the bridge until ``stop`` is set (or SIGTERM / Ctrl-C)."""
-    from shared.transport import serve
-
     serve(settings.zenoh, lambda session: Bridge(session, settings), stop=stop)
 
 
 def main() -> None:
-    """``python -m services.robot_bridge.bridge``: settings from the environment, inside the
-    project's one error boundary (exit status :class:`shared.cli.ExitStatus`)."""
-    from shared.cli import exit_service
-
+    """``python -m services.robot_bridge.bridge``: the bridge from its environment settings, inside
+    the one error boundary (:func:`shared.cli.exit_service`)."""
     exit_service(BridgeSettings, run)
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from services.robot_bridge.settings import SimRobotSettings
 from services.robot_bridge.supervision import SupervisionWatchdog
 from shared import keys
+from shared.cli import exit_service
 from shared.errors import GaitprefError
 from shared.robot_model import AmberParams
 from shared.robot_sim import AmberSim, Frame
@@ -44,6 +45,7 @@ from shared.schemas.bridge import (
 from shared.transport import (
     Rejections,
     reliable_publisher,
+    serve,
     telemetry_publisher,
     undeclare_all,
 )
@@ -363,16 +365,12 @@ class SimRobot:
 
 def run(*, settings: SimRobotSettings, stop: threading.Event | None = None) -> None:
     """Serve as the simulated robot until ``stop`` is set (or SIGTERM / Ctrl-C)."""
-    from shared.transport import serve
-
     serve(settings.zenoh, lambda session: SimRobot(session, settings), stop=stop)
 
 
 def main() -> None:
-    """``python -m services.robot_bridge.sim_robot``: settings from the environment, inside the
-    project's one error boundary (exit status :class:`shared.cli.ExitStatus`)."""
-    from shared.cli import exit_service
-
+    """``python -m services.robot_bridge.sim_robot``: the simulated robot from its environment
+    settings, inside the one error boundary (:func:`shared.cli.exit_service`)."""
     exit_service(SimRobotSettings, run)
 
 
