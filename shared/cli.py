@@ -20,7 +20,7 @@ into one line on stderr and an :class:`ExitStatus`:
 It also holds what every command module shares around the boundary: :func:`given` (the options
 a user gave, as settings overrides), :func:`configure_logging`, and the ``python -m`` entries
 :func:`exit_commands` (a service's commands, standalone) and :func:`exit_service` (a service from
-its environment settings).
+its environment settings, :func:`run_service`).
 
 It lives in ``shared/`` because the services' own command modules raise these errors and their
 ``python -m`` entries use this boundary, and a service may not import the composition root.
@@ -244,14 +244,18 @@ def exit_commands(
     exit_app(cli, argv)
 
 
+def run_service(
+    settings_cls: type[S], run: Callable[..., object], overrides: Mapping[str, Any] | None = None,
+    *, verbose: bool = False,
+) -> None:
+    """Run a service: ``run(settings=...)`` with ``settings_cls`` built from ``overrides`` and
+    the environment (:func:`build_settings`), after :func:`configure_logging`."""
+    settings = build_settings(settings_cls, overrides)
+    configure_logging(verbose=verbose)
+    run(settings=settings)
+
+
 def exit_service(settings_cls: type[S], run: Callable[..., object]) -> None:
-    """A service's ``python -m`` module entry: ``run(settings=...)`` with ``settings_cls`` built
-    from the environment, logging at INFO, inside the error boundary; exits the process with the
-    :class:`ExitStatus`."""
-
-    def body() -> None:
-        settings = build_settings(settings_cls)
-        configure_logging()
-        run(settings=settings)
-
-    sys.exit(int(run_guarded(body)))
+    """A service's ``python -m`` module entry: :func:`run_service` from the environment alone,
+    inside the error boundary; exits the process with the :class:`ExitStatus`."""
+    sys.exit(int(run_guarded(lambda: run_service(settings_cls, run))))

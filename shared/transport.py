@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from shared.schemas.bridge import ErrorReport, clip_reason
+from shared.schemas.bridge import ErrorReport, clip_reason, payload_excerpt
 from shared.zenoh_settings import ZenohSettings
 
 if TYPE_CHECKING:
@@ -172,7 +172,7 @@ def error_report(
         key_expr=key_expr,
         reason=reason,
         trial_id=trial_id,
-        payload_excerpt=repr(payload[:200]),
+        payload_excerpt=payload_excerpt(payload),
         t_unix_s=time.time(),
     )
 

@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from services.robot_bridge.settings import BridgeSettings, SimRobotSettings
-from shared.cli import build_settings, configure_logging, exit_commands, given
+from shared.cli import build_settings, exit_commands, given, run_service
 
 #: The zenoh endpoint options of ``bridge`` and ``sim-robot``.
 Listen = Annotated[
@@ -44,9 +44,7 @@ def bridge(
         robot_id=robot_id, watchdog_timeout_s=watchdog_s, robot_model_id=model_id,
         zenoh={"listen": listen, "connect": connect},
     )
-    settings = build_settings(BridgeSettings, overrides)
-    configure_logging(verbose=verbose)
-    run(settings=settings)
+    run_service(BridgeSettings, run, overrides, verbose=verbose)
 
 
 def sim_robot(
@@ -69,9 +67,7 @@ def sim_robot(
         robot_id=robot_id, real_time_factor=real_time_factor,
         zenoh={"listen": listen, "connect": connect}, sim={"spring_feet": spring_feet},
     )
-    settings = build_settings(SimRobotSettings, overrides)
-    configure_logging(verbose=verbose)
-    run(settings=settings)
+    run_service(SimRobotSettings, run, overrides, verbose=verbose)
 
 
 def robot_trial(

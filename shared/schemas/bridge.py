@@ -103,11 +103,18 @@ MAX_KP_NM_PER_RAD = 10000.0
 MAX_KD_NMS_PER_RAD = 1000.0
 
 Reason = Annotated[str, Field(max_length=MAX_REASON_CHARS)]
+#: The first bytes of a rejected payload (their ``repr``), for the log: at most 1 kB.
+PayloadExcerpt = Annotated[str, Field(max_length=1024)]
 #: A finite float (pydantic accepts inf and NaN in a plain float field).
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 Vector14 = Annotated[list[Finite], Field(min_length=14, max_length=14)]
 TrialId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:\-]+$")]
+
+
+def payload_excerpt(payload: bytes, n_bytes: int = 200) -> str:
+    """The :data:`PayloadExcerpt` of ``payload``: the ``repr`` of its first ``n_bytes``."""
+    return repr(payload[:n_bytes])
 
 
 def clip_reason(text: str, limit: int = MAX_REASON_CHARS) -> str:
@@ -476,7 +483,7 @@ class ErrorReport(BaseModel):
     reason: Reason
     trial_id: str | None = None
     #: The first bytes of the offending payload (repr), for the log.
-    payload_excerpt: Annotated[str, Field(max_length=1024)] = ""
+    payload_excerpt: PayloadExcerpt = ""
     t_unix_s: float
 
 

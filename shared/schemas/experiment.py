@@ -33,7 +33,13 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from shared.schemas.bridge import MAX_REASON_CHARS, MAX_TRIAL_STEPS, Reason, TrialSummary
+from shared.schemas.bridge import (
+    MAX_REASON_CHARS,
+    MAX_TRIAL_STEPS,
+    PayloadExcerpt,
+    Reason,
+    TrialSummary,
+)
 
 EXPERIMENT_SCHEMA_VERSION = 1
 
@@ -125,7 +131,7 @@ class ExperimentError(BaseModel):
     fix: Reason
     message_id: str | None = None
     #: The first bytes of the offending payload (repr), for the log.
-    payload_excerpt: Annotated[str, Field(max_length=1024)] = ""
+    payload_excerpt: PayloadExcerpt = ""
     t_unix_s: float
 
 

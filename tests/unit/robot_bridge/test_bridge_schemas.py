@@ -141,3 +141,19 @@ def test_every_json_schema_is_named_and_versioned() -> None:
     assert len(names) == len(JSON_SCHEMAS)
     with pytest.raises(ValidationError):
         TrialControl.model_validate({"command": "jump"})
+
+
+def test_payload_excerpt_is_the_repr_of_the_first_bytes_and_fits_every_error_schema() -> None:
+    from shared.schemas.bridge import ErrorReport, payload_excerpt
+    from shared.schemas.experiment import ExperimentError
+
+    huge = b"\xff" * 100_000
+    excerpt = payload_excerpt(huge)
+    assert excerpt == repr(b"\xff" * 200)
+    ErrorReport(robot_id="r", source="bridge", key_expr="k", reason="x",
+                payload_excerpt=excerpt, t_unix_s=0.0)
+    ExperimentError(experiment_id="e", key_expr="k", field="f", problem="p", fix="x",
+                    payload_excerpt=excerpt, t_unix_s=0.0)
+    with pytest.raises(ValidationError, match="payload_excerpt"):
+        ErrorReport(robot_id="r", source="bridge", key_expr="k", reason="x",
+                    payload_excerpt="x" * 1025, t_unix_s=0.0)
