@@ -7,6 +7,16 @@ SOLVE_QUEUE = "gaitpref.solve"
 #: Registered name of the one optimizer task; clients publish it by name (Celery ``send_task``).
 SOLVE_TASK_NAME = "gaitpref.solve_gait"
 CACHE_PREFIX = "gaitpref:gait"
+#: Redis (broker database): ``gaitpref:worker:<node name>`` = a worker main process's heartbeat
+#: (wall-clock time, with a TTL; :mod:`services.optimizer_worker.celery_app`), read by the
+#: container health check (:mod:`services.local.healthcheck`) instead of a Celery ping.
+WORKER_HEARTBEAT_PREFIX = "gaitpref:worker"
+
+
+def worker_heartbeat_key(node: str) -> str:
+    """Redis key ``gaitpref:worker:<node>`` of the heartbeat of the Celery node ``node``
+    (``name@host``)."""
+    return f"{WORKER_HEARTBEAT_PREFIX}:{node}"
 
 # ---- zenoh (robot bridge, preferences) ------------------------------------------------------
 ZENOH_PREFIX = "gaitpref"

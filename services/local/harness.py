@@ -235,6 +235,10 @@ def redis_binary() -> str:
     return binary
 
 
+#: ``maxmemory`` of a persistent test server, as deploy/redis/redis.conf.
+PERSISTENT_MAXMEMORY = "256mb"
+
+
 class RedisServer(ManagedProcess):
     """A ``redis-server`` on 127.0.0.1 in its own directory (restartable on the same port).
 
@@ -245,15 +249,24 @@ class RedisServer(ManagedProcess):
         password: ``requirepass``; None = no password.
         tls: serve only TLS on ``port`` with these files (clients need not present a
             certificate); None = plain TCP.
+        acl_path: an aclfile (Redis ACL users, e.g. rendered from ``deploy/redis/users.acl``);
+            None = the default user only. :meth:`start` then pings as ``acl_user``.
+        acl_user: ``(user, password)`` that :meth:`start` and :meth:`client` authenticate as.
+
+    A persistent server has the deployment's memory limit and policy
+    (:data:`PERSISTENT_MAXMEMORY`, ``noeviction``: writes fail past it, no record is evicted).
     """
 
     def __init__(self, workdir: Path, *, port: int | None = None, persistent: bool = False,
-                 password: str | None = None, tls: TlsFiles | None = None) -> None:
+                 password: str | None = None, tls: TlsFiles | None = None,
+                 acl_path: Path | None = None,
+                 acl_user: tuple[str, str] | None = None) -> None:
         self.workdir = workdir
         self.port = port or free_port()
         self.persistent = persistent
         self.password = password
         self.tls = tls
+        self.acl_user = acl_user
         argv = [redis_binary(), "--bind", "127.0.0.1", "--protected-mode", "yes",
                 "--dir", str(workdir), "--save", "",
                 "--appendonly", "yes" if persistent else "no",
@@ -266,6 +279,10 @@ class RedisServer(ManagedProcess):
                      "--tls-ca-cert-file", str(tls.ca_path), "--tls-auth-clients", "no"]
         if password is not None:
             argv += ["--requirepass", password]
+        if persistent:
+            argv += ["--maxmemory", PERSISTENT_MAXMEMORY, "--maxmemory-policy", "noeviction"]
+        if acl_path is not None:
+            argv += ["--aclfile", str(acl_path)]
         super().__init__(argv, cwd=workdir)
 
     @property
@@ -291,6 +308,8 @@ class RedisServer(ManagedProcess):
 
         options: dict[str, Any] = {"password": self.password, "socket_timeout": 2.0,
                                    "socket_connect_timeout": 2.0}
+        if self.acl_user is not None:
+            options["username"], options["password"] = self.acl_user
         if self.tls is not None:
             options["ssl_ca_certs"] = str(self.tls.ca_path)
         return redis.Redis.from_url(self.url, **{**options, **kwargs})

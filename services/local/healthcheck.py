@@ -1,10 +1,16 @@
 """Container health checks that are not a zenoh session (those are ``gaitpref router --check``).
 
-``python -m services.local.healthcheck worker``: the optimizer worker of this container answers
-a Celery ``ping`` (remote control over the broker) within the timeout. The worker's node name
-is ``gaitpref-<pid>@<hostname>`` (:func:`services.optimizer_worker.worker_commands.worker_argv`),
-so a reply from a node ``...@<this container's hostname>`` is this container's worker. Settings
-(broker, password) come from the environment, as the worker's do.
+``python -m services.local.healthcheck worker``: the optimizer worker of this container is
+alive when its heartbeat key is in the broker's Redis. A worker's main process refreshes
+:func:`shared.keys.worker_heartbeat_key` of its node name every
+:data:`~services.optimizer_worker.celery_app.HEARTBEAT_PERIOD_S` seconds with a TTL of
+:data:`~services.optimizer_worker.celery_app.HEARTBEAT_TTL_S`
+(:class:`services.optimizer_worker.celery_app.Heartbeat`), so a stopped or hung worker's key is
+gone within the TTL. No Celery remote control is needed (workers answer no ``ping``). The
+worker's node name is ``gaitpref-<pid>@<hostname>``
+(:func:`services.optimizer_worker.worker_commands.worker_argv`), so a key ``...@<this
+container's hostname>`` is this container's worker. Settings (broker, user, password) come from
+the environment, as the worker's do.
 """
 
 from __future__ import annotations
@@ -13,31 +19,40 @@ import socket
 import sys
 
 from services.optimizer_worker.settings import WorkerSettings
+from shared import keys
+from shared.redis_client import TRANSIENT_REDIS_ERRORS, redis_client
 
 
-def worker_alive(settings: WorkerSettings, *, hostname: str, timeout_s: float = 3.0) -> list[str]:
-    """The Celery nodes ``*@hostname`` that answered a ping within ``timeout_s`` (may be empty)."""
-    from services.optimizer_worker.celery_app import make_app
+def worker_alive(settings: WorkerSettings, *, hostname: str) -> list[str]:
+    """The Celery nodes ``*@hostname`` whose heartbeat key is in the broker (may be empty).
 
-    app = make_app(settings)
+    Raises:
+        redis.exceptions.RedisError: the broker is unreachable or refuses the credentials.
+    """
+    client = redis_client(settings.redis, settings.resolved_broker_url)
+    prefix = keys.worker_heartbeat_key("")
     try:
-        replies = app.control.ping(timeout=timeout_s) or []
+        found = client.scan_iter(match=keys.worker_heartbeat_key(f"*@{hostname}"), count=1000)
+        return sorted(k.decode()[len(prefix):] for k in found)
     finally:
-        app.close()
-    return [node for reply in replies for node in reply if node.endswith(f"@{hostname}")]
+        client.close()
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``worker [TIMEOUT_S]``: exit 0 if this host's worker answers, else 1 (why on stderr)."""
+    """``worker``: exit 0 if this host's worker has a heartbeat, else 1 (why on stderr)."""
     args = sys.argv[1:] if argv is None else argv
-    if not args or args[0] != "worker":
-        print("usage: python -m services.local.healthcheck worker [TIMEOUT_S]", file=sys.stderr)
+    if not args or args[0] != "worker" or len(args) > 2:
+        print("usage: python -m services.local.healthcheck worker", file=sys.stderr)
         return 2
-    timeout_s = float(args[1]) if len(args) > 1 else 3.0
     hostname = socket.gethostname()
-    nodes = worker_alive(WorkerSettings(), hostname=hostname, timeout_s=timeout_s)
+    try:
+        nodes = worker_alive(WorkerSettings(), hostname=hostname)
+    except TRANSIENT_REDIS_ERRORS as exc:
+        print(f"the broker is unreachable: {exc}", file=sys.stderr)
+        return 1
     if not nodes:
-        print(f"no Celery worker @{hostname} answered a ping within {timeout_s:g} s",
+        print(f"no heartbeat of a Celery worker @{hostname} "
+              f"({keys.worker_heartbeat_key('*@' + hostname)} is not in the broker)",
               file=sys.stderr)
         return 1
     print(", ".join(nodes))

@@ -6,6 +6,14 @@ only after it ran (``acks_late``), is re-queued if its worker process dies
 kombu's Redis transport re-queues the unacknowledged task of a worker killed outright after
 ``visibility_timeout`` (see :mod:`services.optimizer_worker.settings` for the timing chain).
 
+Remote control is restricted (issue 10): a worker answers only the commands of
+:data:`REMOTE_CONTROL_COMMANDS` (``revoke``: the experiment service cancels stale pre-solves), so
+a broker client cannot ``shutdown`` workers, stop their consumers or resize their pools; who may
+publish on the broker at all is the Redis ACL's (``deploy/redis/users.acl``). Liveness is not a
+Celery ``ping`` but a heartbeat key the worker's main process refreshes
+(:func:`shared.keys.worker_heartbeat_key`, :class:`Heartbeat`), read by
+:mod:`services.local.healthcheck`.
+
 Only the workers build this app; it registers the task of :mod:`services.optimizer_worker.tasks`
 (which imports neither this module nor the app). Clients publish by name from the light app of
 :func:`services.optimizer_worker.client.make_client_app`.
@@ -13,13 +21,30 @@ Only the workers build this app; it registers the task of :mod:`services.optimiz
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import threading
+import time
 from typing import Any
 
-from celery import Celery
+from celery import Celery, signals
+from celery.worker import control
 
 from services.optimizer_worker import tasks
 from services.optimizer_worker.client import client_config, make_client_app
 from services.optimizer_worker.settings import WorkerSettings
+from shared import keys
+from shared.redis_client import TRANSIENT_REDIS_ERRORS, redis_client
+
+log = logging.getLogger(__name__)
+
+#: The remote-control commands a worker answers; every other one (``shutdown``,
+#: ``cancel_consumer``, ``pool_shrink``, ``rate_limit``, ...) is unknown to it.
+REMOTE_CONTROL_COMMANDS = frozenset({"revoke"})
+#: Period of the heartbeat writes and lifetime of the heartbeat key [s]: the key is gone
+#: ``HEARTBEAT_TTL_S`` after the worker's main process stopped (or hung).
+HEARTBEAT_PERIOD_S = 2.0
+HEARTBEAT_TTL_S = 10.0
 
 
 def celery_config(settings: WorkerSettings) -> dict[str, Any]:
@@ -51,6 +76,7 @@ def celery_config(settings: WorkerSettings) -> dict[str, Any]:
         "worker_concurrency": settings.concurrency,
         "worker_proc_alive_timeout": settings.process_start_timeout_s,
         "worker_send_task_events": False,
+        # on for `revoke` only (restrict_remote_control, at worker start-up)
         "worker_enable_remote_control": True,
     })
     return conf
@@ -68,4 +94,80 @@ def make_app(settings: WorkerSettings) -> Celery:
     app = make_client_app(settings)
     app.conf.update(celery_config(settings))
     tasks.register(app, settings)
+    _connect_worker_signals(app, settings)
     return app
+
+
+def restrict_remote_control(handlers: dict[str, Any] | None = None) -> list[str]:
+    """Remove every remote-control command but :data:`REMOTE_CONTROL_COMMANDS` from
+    ``handlers`` (None = Celery's registry, which a worker's mailbox reads); the removed names.
+    Called in a worker's main process before it starts consuming."""
+    table = control.Panel.data if handlers is None else handlers
+    removed = sorted(set(table) - REMOTE_CONTROL_COMMANDS)
+    for name in removed:
+        del table[name]
+    return removed
+
+
+class Heartbeat:
+    """A thread that sets :func:`shared.keys.worker_heartbeat_key` of ``node`` to the time
+    every ``period_s`` seconds, with a TTL of ``ttl_s`` (deleted on :meth:`stop`).
+
+    Args:
+        client: a redis-py client of the broker database.
+        node: the Celery node name (``name@host``).
+    """
+
+    def __init__(self, client: Any, node: str, *, period_s: float = HEARTBEAT_PERIOD_S,
+                 ttl_s: float = HEARTBEAT_TTL_S) -> None:
+        self.client = client
+        self.key = keys.worker_heartbeat_key(node)
+        self.period_s = period_s
+        self.ttl_ms = int(ttl_s * 1000)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gaitpref-heartbeat", daemon=True)
+
+    def beat(self) -> None:
+        self.client.set(self.key, f"{time.time():.3f}", px=self.ttl_ms)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.beat()
+            except TRANSIENT_REDIS_ERRORS as exc:  # the broker is away: the key expires
+                log.warning("heartbeat %s not written: %s", self.key, exc)
+            self._stop.wait(self.period_s)
+
+    def start(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=self.period_s + 5)
+        with contextlib.suppress(*TRANSIENT_REDIS_ERRORS):
+            self.client.delete(self.key)
+
+
+def _connect_worker_signals(app: Celery, settings: WorkerSettings) -> None:
+    """In a worker of ``app`` (not in a process that only builds it): restrict remote control
+    at start-up, beat while it consumes, stop beating at shutdown."""
+    beats: list[Heartbeat] = []
+
+    def on_init(sender: Any = None, **_: Any) -> None:
+        if getattr(sender, "app", None) is app:
+            restrict_remote_control()
+
+    def on_ready(sender: Any = None, **_: Any) -> None:
+        if getattr(sender, "app", None) is app:
+            client = redis_client(settings.redis, settings.resolved_broker_url)
+            beats.append(Heartbeat(client, sender.hostname).start())
+
+    def on_shutdown(**_: Any) -> None:
+        while beats:
+            beats.pop().stop()
+
+    uid = f"gaitpref-{id(app)}"
+    signals.worker_init.connect(on_init, weak=False, dispatch_uid=f"{uid}-init")
+    signals.worker_ready.connect(on_ready, weak=False, dispatch_uid=f"{uid}-ready")
+    signals.worker_shutdown.connect(on_shutdown, weak=False, dispatch_uid=f"{uid}-shutdown")
