@@ -225,13 +225,17 @@ def test_a_slow_telemetry_listener_never_stalls_the_robot(
         assert 0 < len(seen) < 200 / 4  # the slow listener got some batches, far from all
 
 
+def _start(client: RobotClient, cmd: GaitCommand, *, timeout_s: float = 10.0) -> None:
+    """Send ``cmd`` and start it; return once the bridge reports the trial running."""
+    client.send_gait(cmd)
+    client.wait_state(cmd.trial_id, "accepted", timeout_s=timeout_s)
+    client.control("start", cmd.trial_id)
+    client.wait_state(cmd.trial_id, "running", timeout_s=timeout_s)
+
+
 def test_emergency_stop_stops_the_robot_at_once(a_star: dict[str, Any]) -> None:
     with rig("it-estop", real_time_factor=1.0) as r:
-        cmd = command_from_released(a_star, trial_id="estop-1", n_steps=200)
-        r.client.send_gait(cmd)
-        r.client.wait_state("estop-1", "accepted")
-        r.client.control("start", "estop-1")
-        r.client.wait_state("estop-1", "running")
+        _start(r.client, command_from_released(a_star, trial_id="estop-1", n_steps=200))
         time.sleep(0.5)
         t0 = time.monotonic()
         r.client.control("estop", reason="operator pressed the button")
@@ -262,20 +266,13 @@ def robot_process(endpoint: str, robot_id: str, logfile: Path) -> Iterator[Manag
 def _start_long_trial(r: Rig, a_star: dict[str, Any], trial_id: str) -> None:
     _wait(lambda: r.bridge.robot_model_id is not None and r.bridge.robot_alive, 60.0,
           "robot process")
-    r.client.send_gait(command_from_released(a_star, trial_id=trial_id, n_steps=200))
-    r.client.wait_state(trial_id, "accepted", timeout_s=10)
-    r.client.control("start", trial_id)
-    r.client.wait_state(trial_id, "running", timeout_s=10)
+    _start(r.client, command_from_released(a_star, trial_id=trial_id, n_steps=200))
     time.sleep(0.5)
 
 
 def test_stop_ends_the_trial_gracefully_with_a_summary(a_star: dict[str, Any]) -> None:
     with rig("it-stop", real_time_factor=1.0) as r:
-        cmd = command_from_released(a_star, trial_id="stop-1", n_steps=200)
-        r.client.send_gait(cmd)
-        r.client.wait_state("stop-1", "accepted")
-        r.client.control("start", "stop-1")
-        r.client.wait_state("stop-1", "running")
+        _start(r.client, command_from_released(a_star, trial_id="stop-1", n_steps=200))
         time.sleep(1.0)
         r.client.control("stop", "stop-1", reason="operator is done")
         summary = r.client.wait_summary("stop-1", timeout_s=5)
