@@ -138,23 +138,26 @@ def main(argv: list[str] | None = None) -> int:
             one_hop: list[float] = []
             lock = threading.Lock()
 
-            def timer(store: list[float]) -> Any:
-                def on_gait(sample: Any) -> None:
-                    now = time.time()
-                    cmd = GaitCommand.model_validate_json(sample.payload.to_bytes())
-                    if cmd.sent_at_unix_s is not None:
-                        with lock:
-                            store.append(now - cmd.sent_at_unix_s)
+            def timer(store: list[float], model: type[GaitCommand | TrialControl]) -> Any:
+                """A subscriber callback that appends each message's age since its
+                ``sent_at_unix_s`` [s] to ``store``."""
 
-                return on_gait
+                def on_message(sample: Any) -> None:
+                    now = time.time()
+                    msg = model.model_validate_json(sample.payload.to_bytes())
+                    if msg.sent_at_unix_s is not None:
+                        with lock:
+                            store.append(now - msg.sent_at_unix_s)
+
+                return on_message
 
             probe = s_probe.declare_subscriber(
-                keys.robot_key("bench", keys.ROBOT_GAIT_LEAF), timer(latencies)
+                keys.robot_key("bench", keys.ROBOT_GAIT_LEAF), timer(latencies, GaitCommand)
             )
             # the learner's own key, routed by the bridge's zenoh router without the bridge's
             # Python handler: the transport's share of the latency
             probe_hop = s_probe.declare_subscriber(
-                keys.robot_key("bench", keys.GAIT_LEAF), timer(one_hop)
+                keys.robot_key("bench", keys.GAIT_LEAF), timer(one_hop, GaitCommand)
             )
             time.sleep(0.3)
             base = a_star.model_copy(update={"n_steps": 1, "duration_s": None})
@@ -186,16 +189,8 @@ def main(argv: list[str] | None = None) -> int:
 
             # ---- 2b. emergency-stop relay latency (same path, real-time priority) -----------
             estops: list[float] = []
-
-            def on_control(sample: Any) -> None:
-                now = time.time()
-                ctl = TrialControl.model_validate_json(sample.payload.to_bytes())
-                if ctl.sent_at_unix_s is not None:
-                    with lock:
-                        estops.append(now - ctl.sent_at_unix_s)
-
             probe_ctl = s_probe.declare_subscriber(
-                keys.robot_key("bench", keys.ROBOT_CONTROL_LEAF), on_control
+                keys.robot_key("bench", keys.ROBOT_CONTROL_LEAF), timer(estops, TrialControl)
             )
             time.sleep(0.3)
             for _ in range(args.commands):
