@@ -1,10 +1,10 @@
 # gaitpref on one host (or many: point more optimizer workers at the same broker).
 #
-#   openssl rand -hex 24 > deploy/secrets/redis_password
+#   sudo deploy/make-secrets.sh deploy/secrets lab   # secret files, 0600, owner uid 10001
 #   docker-compose -p gaitpref --profile sim build
 #   docker-compose -p gaitpref --profile sim up -d --scale optimizer_worker=4
 #   docker-compose -p gaitpref --profile tools run --rm operator prefer --experiment experiment-1 \
-#       --iteration 0 --winner A --connect tcp/router:7447 --wait-s 600
+#       --iteration 0 --winner A --operator lab --connect tcp/router:7447 --wait-s 600
 #
 # One file for the world and for CI (scripts/compose-smoke.sh); only build arguments and
 # environment differ (all optional; empty = the Dockerfiles' defaults):
@@ -16,14 +16,24 @@
 #   GAITPREF_IMAGE_TAG      tag of the two local images (default: local)
 #   GAITPREF_SECRETS_DIR    folder of the secret files (default: deploy/secrets)
 #   GAITPREF_ZENOH_PUBLISH  host address:port of the router (default 127.0.0.1:7447, loopback
-#                           only; `0.0.0.0:7447` for a lab network once zenoh auth is on)
+#                           only; `0.0.0.0:7447` for a lab network: every session authenticates,
+#                           TLS when configured, README "Security")
+#   GAITPREF_OPERATOR       the operator of the `operator` tools (zenoh user operator-<name>, may
+#                           answer only EXPERIMENT_ID; default lab)
 #   ROBOT_ID, EXPERIMENT_ID, SIM_REAL_TIME_FACTOR, GAITPREF_CONCURRENCY,
 #   GAITPREF_EXPERIMENT_MAX_ITERATIONS, GAITPREF_EXPERIMENT_TRIAL_STEPS,
 #   GAITPREF_EXPERIMENT_PRESOLVE_NEXT (default true)
 # Written for the Compose Specification as docker-compose v1 (>= 1.28: profiles, depends_on
 # conditions) and v2 read it: no top-level `name:` (v1 rejects it; pass -p), no `version:`.
-# Secrets are files mounted read-only under /run/secrets; services read them through
-# GAITPREF_*_FILE variables (deploy/gaitpref-env.sh), never from the command line.
+# Secrets are files mounted read-only under /run/secrets, each service only its own; services
+# read them through GAITPREF_*_FILE variables (deploy/gaitpref-env.sh), never from the command
+# line. Files in GAITPREF_SECRETS_DIR, mode 0600, owned by uid 10001 (the image's gaitpref user;
+# Redis's entry point reads its four as root, then drops to the redis user):
+#   redis_worker redis_learner redis_operator redis_healthcheck   Redis ACL users' passwords
+#       (deploy/redis/users.acl: what each role may do)
+#   zenoh_users   the router's user:password lines: learner, bridge, robot, operator-<name>,
+#       monitor;  zenoh_learner zenoh_bridge zenoh_robot zenoh_operator zenoh_monitor: each
+#       user's password (zenoh_operator: operator-$GAITPREF_OPERATOR's)
 # Every numerical process uses one BLAS/OpenMP thread (OMP_NUM_THREADS=1 in the image).
 
 x-gaitpref: &gaitpref
@@ -37,24 +47,35 @@ x-gaitpref: &gaitpref
   image: gaitpref:${GAITPREF_IMAGE_TAG:-local}
   restart: unless-stopped
   init: true
-  secrets: [redis_password]
+  secrets: [zenoh_monitor]
 
-# Health checks are Python processes (a zenoh session, a Celery ping): every 10 s, so that a
-# small host is not kept busy by them; depends_on waits for them.
-# Redis databases: 0 broker and results, 1 gait cache, 2 experiment records.
+# Health checks are Python processes (a zenoh session as the `monitor` user, a heartbeat key):
+# every 10 s, so that a small host is not kept busy by them; depends_on waits for them.
+x-check-env: &check-env
+  GAITPREF_CHECK_ZENOH__USERNAME: monitor
+  GAITPREF_CHECK_ZENOH__PASSWORD_FILE: /run/secrets/zenoh_monitor
+
+# Redis databases: 0 broker and results, 1 gait cache, 2 experiment records; one ACL user per
+# role (deploy/redis/users.acl), the default user off.
 x-worker-env: &worker-env
   GAITPREF_PROFILE: deployed
-  GAITPREF_REDIS_PASSWORD_FILE: /run/secrets/redis_password
+  GAITPREF_REDIS__USERNAME: worker
+  GAITPREF_REDIS_PASSWORD_FILE: /run/secrets/redis_worker
   GAITPREF_BROKER_URL: redis://redis:6379/0
   GAITPREF_CACHE_URL: redis://redis:6379/1
 
 x-experiment-env: &experiment-env
+  <<: *check-env
   GAITPREF_EXPERIMENT_REDIS__URL: redis://redis:6379/2
-  GAITPREF_EXPERIMENT_REDIS__PASSWORD_FILE: /run/secrets/redis_password
+  GAITPREF_EXPERIMENT_REDIS__USERNAME: learner
+  GAITPREF_EXPERIMENT_REDIS__PASSWORD_FILE: /run/secrets/redis_learner
   GAITPREF_EXPERIMENT_OPTIMIZER__PROFILE: deployed
   GAITPREF_EXPERIMENT_OPTIMIZER__REDIS__URL: redis://redis:6379/0
-  GAITPREF_EXPERIMENT_OPTIMIZER__REDIS__PASSWORD_FILE: /run/secrets/redis_password
+  GAITPREF_EXPERIMENT_OPTIMIZER__REDIS__USERNAME: learner
+  GAITPREF_EXPERIMENT_OPTIMIZER__REDIS__PASSWORD_FILE: /run/secrets/redis_learner
   GAITPREF_EXPERIMENT_OPTIMIZER__CACHE_URL: redis://redis:6379/1
+  GAITPREF_EXPERIMENT_ZENOH__USERNAME: learner
+  GAITPREF_EXPERIMENT_ZENOH__PASSWORD_FILE: /run/secrets/zenoh_learner
 
 services:
   redis:
@@ -64,11 +85,11 @@ services:
         REDIS_BASE_IMAGE: ${GAITPREF_REDIS_BASE_IMAGE:-}
     image: gaitpref-redis:${GAITPREF_IMAGE_TAG:-local}
     # Broker, result backend, gait cache and experiment records; AOF so records survive
-    # restarts (deploy/redis/redis.conf). Not published: only the compose network reaches it.
+    # restarts, maxmemory with noeviction (deploy/redis/redis.conf); the ACL users of
+    # deploy/redis/users.acl with the passwords of the four secrets. Not published: only the
+    # compose network reaches it.
     restart: unless-stopped
-    secrets: [redis_password]
-    environment:
-      REDIS_PASSWORD_FILE: /run/secrets/redis_password
+    secrets: [redis_worker, redis_learner, redis_operator, redis_healthcheck]
     volumes: ["redis-data:/data"]
     healthcheck:
       test: ["CMD", "gaitpref-redis-health"]
@@ -79,11 +100,18 @@ services:
   router:
     <<: *gaitpref
     # The zenoh router every session connects to (gaitpref router); multicast scouting off.
+    # Every session authenticates (zenoh_users); the ACL (shared/zenoh_acl.py) lets each user
+    # publish only its role's keys, operator-$GAITPREF_OPERATOR only EXPERIMENT_ID's answers.
     command: ["router"]
-    secrets: []
+    secrets: [zenoh_users, zenoh_monitor]
     environment:
+      <<: *check-env
       GAITPREF_ROUTER_ZENOH__LISTEN: '["tcp/0.0.0.0:7447"]'
       GAITPREF_ROUTER_CONFIG_PATH: /etc/gaitpref/zenoh/router.json5
+      GAITPREF_ROUTER_USERS_FILE: /run/secrets/zenoh_users
+      GAITPREF_ROUTER_ACCESS: >-
+        {"robot_ids": ["${ROBOT_ID:-amber3m-sim}"],
+         "operators": {"${GAITPREF_OPERATOR:-lab}": ["${EXPERIMENT_ID:-experiment-1}"]}}
     volumes: ["./deploy/zenoh/router.json5:/etc/gaitpref/zenoh/router.json5:ro"]
     ports: ["${GAITPREF_ZENOH_PUBLISH:-127.0.0.1:7447}:7447"]
     healthcheck:
@@ -98,6 +126,7 @@ services:
     # One solve per worker process; GAITPREF_CONCURRENCY processes per container (default: its
     # cores). Scale out with --scale or on other machines with the same broker (README).
     command: ["worker"]
+    secrets: [redis_worker]
     environment:
       <<: *worker-env
       GAITPREF_CONCURRENCY:
@@ -110,17 +139,23 @@ services:
       redis:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "gaitpref-env", "python", "-m", "services.local.healthcheck", "worker", "3"]
+      # the worker's heartbeat key (no Celery remote control: workers answer only revoke)
+      test: ["CMD", "gaitpref-env", "python", "-m", "services.local.healthcheck", "worker"]
       interval: 10s
       timeout: 90s
       retries: 30
 
   robot_bridge:
     <<: *gaitpref
-    # A zenoh router of its own on loopback, joined to the deployment's router.
-    command: ["bridge", "--robot-id", "${ROBOT_ID:-amber3m-sim}",
-              "--listen", "tcp/127.0.0.1:7448", "--connect", "tcp/router:7447"]
-    secrets: []
+    # A client of the deployment's router, as the `bridge` user.
+    command: ["bridge", "--robot-id", "${ROBOT_ID:-amber3m-sim}", "--connect", "tcp/router:7447"]
+    secrets: [zenoh_bridge, zenoh_monitor]
+    environment:
+      <<: *check-env
+      GAITPREF_BRIDGE_ZENOH__MODE: client
+      GAITPREF_BRIDGE_ZENOH__LISTEN: "[]"
+      GAITPREF_BRIDGE_ZENOH__USERNAME: bridge
+      GAITPREF_BRIDGE_ZENOH__PASSWORD_FILE: /run/secrets/zenoh_bridge
     depends_on:
       router:
         condition: service_healthy
@@ -137,9 +172,12 @@ services:
     command: ["sim-robot", "--robot-id", "${ROBOT_ID:-amber3m-sim}",
               "--connect", "tcp/router:7447",
               "--real-time-factor", "${SIM_REAL_TIME_FACTOR:-1}"]
-    secrets: []
+    secrets: [zenoh_robot, zenoh_monitor]
     profiles: ["sim"]
     environment:
+      <<: *check-env
+      GAITPREF_BRIDGE_SIM_ZENOH__USERNAME: robot
+      GAITPREF_BRIDGE_SIM_ZENOH__PASSWORD_FILE: /run/secrets/zenoh_robot
       # stop a trial when the bridge's heartbeats are silent this long (<= 0.5 s)
       GAITPREF_BRIDGE_SIM_SUPERVISION_TIMEOUT_S:
     depends_on:
@@ -158,6 +196,7 @@ services:
     command: ["experiment", "run", "--id", "${EXPERIMENT_ID:-experiment-1}",
               "--connect", "tcp/router:7447", "--robot-id", "${ROBOT_ID:-amber3m-sim}"]
     restart: on-failure
+    secrets: [redis_learner, zenoh_learner, zenoh_monitor]
     environment:
       <<: *experiment-env
       GAITPREF_EXPERIMENT_PRESOLVE_NEXT: ${GAITPREF_EXPERIMENT_PRESOLVE_NEXT:-true}
@@ -179,18 +218,44 @@ services:
 
   operator:
     <<: *gaitpref
-    # The operator's tools, one-off: `run --rm operator prefer ...`, `... experiment show ...`.
+    # The operator's tools, one-off: `run --rm operator prefer ...`, `... experiment show ...`:
+    # zenoh user operator-$GAITPREF_OPERATOR (its own preference key), Redis user operator
+    # (reads the experiment records, nothing else).
     profiles: ["tools"]
     restart: "no"
+    secrets: [redis_operator, zenoh_operator, zenoh_monitor]
     environment:
-      <<: *experiment-env
+      <<: *check-env
+      GAITPREF_EXPERIMENT_REDIS__URL: redis://redis:6379/2
+      GAITPREF_EXPERIMENT_REDIS__USERNAME: operator
+      GAITPREF_EXPERIMENT_REDIS__PASSWORD_FILE: /run/secrets/redis_operator
+      GAITPREF_EXPERIMENT_ZENOH__USERNAME: operator-${GAITPREF_OPERATOR:-lab}
+      GAITPREF_EXPERIMENT_ZENOH__PASSWORD_FILE: /run/secrets/zenoh_operator
     depends_on:
       router:
         condition: service_healthy
 
 secrets:
-  redis_password:
-    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/redis_password
+  redis_worker:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/redis_worker
+  redis_learner:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/redis_learner
+  redis_operator:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/redis_operator
+  redis_healthcheck:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/redis_healthcheck
+  zenoh_users:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/zenoh_users
+  zenoh_learner:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/zenoh_learner
+  zenoh_bridge:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/zenoh_bridge
+  zenoh_robot:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/zenoh_robot
+  zenoh_operator:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/zenoh_operator
+  zenoh_monitor:
+    file: ${GAITPREF_SECRETS_DIR:-./deploy/secrets}/zenoh_monitor
 
 volumes:
   redis-data:

@@ -6,7 +6,10 @@
 # experiment service (3 iterations), SIGKILLs a worker container in the middle of a solve,
 # answers every prompt with `gaitpref prefer` from one-off operator containers, and checks that
 # the experiment finished with every gait solved and the killed worker's task solved by the
-# other. `down -v` at the end, whatever happened; exit 0 only if every step passed.
+# other; then that the zenoh router refuses an unauthenticated session and drops an operator's
+# answer for another experiment (or under another operator's name). Secrets: fresh random ones
+# (deploy/make-secrets.sh) in a temporary folder, 0600, never on a command line. `down -v` at
+# the end, whatever happened; exit 0 only if every step passed.
 #
 # As root on a Debian machine: installs docker.io, docker-compose and debootstrap if missing,
 # starts dockerd if none runs (and stops it at the end, by pid). Same compose.yaml as the world:
@@ -38,6 +41,7 @@ export GAITPREF_EXPERIMENT_MAX_ITERATIONS=3
 export GAITPREF_EXPERIMENT_TRIAL_STEPS=10
 export GAITPREF_EXPERIMENT_PRESOLVE_NEXT=false   # only the solves each iteration needs
 export GAITPREF_ZENOH_PUBLISH="127.0.0.1:"   # loopback, an ephemeral host port: no clash
+export GAITPREF_OPERATOR=smoke   # zenoh user operator-smoke, may answer EXPERIMENT_ID only
 workdir="$(mktemp -d /tmp/gaitpref-smoke.XXXXXX)"
 export GAITPREF_SECRETS_DIR="$workdir/secrets"
 
@@ -105,9 +109,9 @@ base_image() {
 }
 
 secrets() {
-  mkdir -p "$GAITPREF_SECRETS_DIR" && chmod 700 "$workdir" || return 1
-  # readable by the containers' users (gaitpref 10001, redis); the folder is root's only
-  (umask 022; od -An -tx1 -N24 /dev/urandom | tr -d ' \n' >"$GAITPREF_SECRETS_DIR/redis_password")
+  chmod 700 "$workdir" || return 1
+  # Redis ACL users' and zenoh users' passwords, 0600, owned by the image's gaitpref user
+  sh deploy/make-secrets.sh "$GAITPREF_SECRETS_DIR" "$GAITPREF_OPERATOR"
 }
 
 build_images() {
@@ -238,15 +242,69 @@ killed_task_redone() {
   return 1
 }
 
-# TODO(issue 10, item 4: zenoh authentication): open a zenoh client session on the compose
-# network without credentials (e.g. `compose run --rm -T --no-deps operator router --check
-# --connect tcp/router:7447`, with no user/password files) and require that the router refuses
-# it (non-zero exit, "unavailable" on stderr), while the same check with the operator's
-# credentials passes. Until the router authenticates sessions this step is reported as SKIP.
+# The locked-down router (zenoh_users, the ACL of shared/zenoh_acl.py), from a client container:
+# 1. `gaitpref router --check` without credentials is refused (exit UNAVAILABLE, 4), the same
+#    check as the monitor user passes;
+# 2. an authenticated operator's answers for another experiment, or under another operator's
+#    name, never arrive (a monitor session subscribed to every experiment key sees them not),
+#    while its answer on its own key, sent after them, does.
 unauthenticated_client_refused() {
-  log "TODO: zenoh authentication is not configured yet (deploy/zenoh/router.json5)"
-  return 3
+  local out rc
+  out="$(timeout 120 docker-compose -p "$project" --profile sim --profile tools \
+    run --rm -T --no-deps --entrypoint env operator \
+    -u GAITPREF_CHECK_ZENOH__USERNAME -u GAITPREF_CHECK_ZENOH__PASSWORD_FILE \
+    gaitpref router --check --connect tcp/router:7447 --timeout-s 5 2>&1)"
+  rc=$?
+  printf '%s\n' "$out" | tail -n 3 >&2
+  if [ $rc -ne 4 ]; then
+    log "an unauthenticated session: exit $rc, not 4 (UNAVAILABLE: refused)"
+    return 1
+  fi
+  out="$(timeout 120 docker-compose -p "$project" --profile sim --profile tools \
+    run --rm -T --no-deps operator router --check --connect tcp/router:7447 --timeout-s 10 2>&1)"
+  rc=$?
+  if [ $rc -ne 0 ]; then
+    printf '%s\n' "$out" | tail -n 5 >&2
+    log "the same check as the monitor user failed (exit $rc)"
+    return 1
+  fi
+  log "refused without credentials, accepted as monitor"
+  timeout 120 docker-compose -p "$project" --profile sim --profile tools \
+    run --rm -T --no-deps --entrypoint gaitpref-env operator \
+    python -c "$acl_probe" "$EXPERIMENT_ID" "$GAITPREF_OPERATOR"
 }
+acl_probe='
+import sys, threading
+from shared import keys
+from shared.transport import open_session
+from shared.zenoh_settings import ZenohSettings
+experiment, operator = sys.argv[1], sys.argv[2]
+router = ["tcp/router:7447"]
+monitor = ZenohSettings(mode="client", connect=router, username="monitor",
+                        password_file="/run/secrets/zenoh_monitor")
+me = ZenohSettings(mode="client", connect=router, username=f"operator-{operator}",
+                   password_file="/run/secrets/zenoh_operator")
+denied = [keys.preference_key(experiment + "-other", operator),
+          keys.preference_key(experiment, operator + "-other"),
+          keys.experiment_key(experiment, keys.EXPERIMENT_PREFERENCE_LEAF)]
+allowed = keys.preference_key(experiment, operator)
+got, done = [], threading.Event()
+def on(sample):
+    got.append(str(sample.key_expr))
+    if str(sample.key_expr) == allowed:
+        done.set()
+with open_session(monitor) as mon, open_session(me) as op:
+    sub = mon.declare_subscriber(keys.EXPERIMENTS_PREFIX + "/**", on)
+    threading.Event().wait(1.0)
+    for key in denied:
+        op.put(key, b"acl probe (denied)")
+    op.put(allowed, b"acl probe (allowed)")
+    arrived = done.wait(15.0)
+    sub.undeclare()
+leaked = [k for k in got if k in denied]
+print(f"acl probe: allowed put arrived={arrived}, denied puts that arrived={leaked}", file=sys.stderr)
+sys.exit(0 if arrived and not leaked else 1)
+'
 
 # ---- teardown ---------------------------------------------------------------------------------
 teardown() {

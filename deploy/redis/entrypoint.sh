@@ -1,13 +1,14 @@
 #!/bin/sh
-# Start redis-server with the password of the secret file $REDIS_PASSWORD_FILE (never argv).
+# Start redis-server with the ACL users of /etc/gaitpref/users.acl, whose passwords come from
+# the secret files $REDIS_SECRETS_DIR/redis_<role> (default /run/secrets; never argv, and only
+# their SHA-256 in the aclfile). Runs as root to read the secrets, then as the redis user.
 set -eu
-secret="${REDIS_PASSWORD_FILE:-/run/secrets/redis_password}"
-if [ ! -s "$secret" ]; then
-  echo "gaitpref-redis: no password in $secret (mount the redis_password secret there)" >&2
-  exit 78
+secrets="${REDIS_SECRETS_DIR:-/run/secrets}"
+acl=/run/gaitpref-redis/users.acl
+gaitpref-redis-acl /etc/gaitpref/users.acl "$secrets" "$acl"
+if [ "$(id -u)" = 0 ]; then
+  chown redis:redis "$acl"
+  exec setpriv --reuid=redis --regid=redis --init-groups \
+    redis-server /etc/gaitpref/redis.conf "$@"
 fi
-umask 077
-# requirepass "<password>": quotes and backslashes escaped for redis.conf
-printf 'requirepass "%s"\n' "$(sed 's/[\\"]/\\&/g' "$secret" | tr -d '\n')" \
-  > /run/gaitpref-redis/auth.conf
 exec redis-server /etc/gaitpref/redis.conf "$@"

@@ -1,6 +1,7 @@
 #!/bin/sh
-# Health check: an authenticated PING (password from the secret file, through the environment).
+# Health check: a PING as the healthcheck user (PING is all it may do; password from its secret
+# file, through the environment, never argv).
 set -eu
-REDISCLI_AUTH="$(cat "${REDIS_PASSWORD_FILE:-/run/secrets/redis_password}")"
+REDISCLI_AUTH="$(cat "${REDIS_SECRETS_DIR:-/run/secrets}/redis_healthcheck")"
 export REDISCLI_AUTH
-[ "$(redis-cli -h 127.0.0.1 ping)" = PONG ]
+[ "$(redis-cli --no-auth-warning -h 127.0.0.1 --user healthcheck ping)" = PONG ]
