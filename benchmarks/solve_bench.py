@@ -19,6 +19,10 @@ What it measures (issue 2, "Performance"):
   iterations, success counts; and our step time beside ``T_v1`` for the paper's successfully
   solved AMBER-P actions.
 
+The NLP is benchmarked bare (``SolverOptions(certify=False)``, ``--certify`` to include it);
+the certificate every worker solve carries, its cost and its figures over the same seeded draw
+are ``benchmarks/certify_bench.py``.
+
 Timings on a shared machine are noisy; medians are the figures to quote.
 """
 
@@ -323,10 +327,18 @@ def main(argv: list[str] | None = None) -> int:
         help="also solve every action with the options before issue 9 (mu_design = mu, no "
         "clearance profile, one mesh), interleaved, and print before/after side by side",
     )
+    parser.add_argument(
+        "--certify", action="store_true",
+        help="certify every solve as the workers do (SolverOptions.certify; several seconds per "
+        "gait); default: the bare NLP, whose certificate benchmarks/certify_bench.py measures",
+    )
     args = parser.parse_args(argv)
     n, n_ref = (12, 3) if args.quick else (args.n, args.n_reference)
 
-    options = SolverOptions() if args.nodes is None else SolverOptions(n_nodes=args.nodes)
+    # the bare NLP by default (its timing figures); the certificate: benchmarks/certify_bench.py
+    options = SolverOptions(certify=args.certify)
+    if args.nodes is not None:
+        options = options.model_copy(update={"n_nodes": args.nodes})
     params = AmberParams()
     space = ActionSpace.paper_default()
     print(f"options: {options.model_dump()}")
