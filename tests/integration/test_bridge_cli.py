@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from services.local.harness import ManagedProcess, endpoint_port, loopback_endpoint, wait_port
+from shared import keys
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
@@ -55,7 +56,8 @@ def test_bridge_schemas_command_prints_every_key_and_schema() -> None:
                          timeout=60, check=True)
     data = json.loads(out.stdout)
     assert "gaitpref/robots/<robot_id>/gait" in data["keys"]
-    assert len(data["keys"]) == 12
+    # every key of the robot protocol, no other (the count grew with estop and robot/heartbeat)
+    assert set(data["keys"]) == {keys.robot_key("<robot_id>", leaf) for leaf in keys.ROBOT_LEAVES}
     assert {"gaitpref.gait_command", "gaitpref.trial_summary", "gaitpref.error"} <= set(
         data["schemas"]
     )
