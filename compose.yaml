@@ -102,6 +102,9 @@ services:
     # The zenoh router every session connects to (gaitpref router); multicast scouting off.
     # Every session authenticates (zenoh_users); the ACL (shared/zenoh_acl.py) lets each user
     # publish only its role's keys, operator-$GAITPREF_OPERATOR only EXPERIMENT_ID's answers.
+    # Not through gaitpref-env: GAITPREF_ROUTER_USERS_FILE is the path the router reads (the
+    # entry point would turn it into the file's content); the passwords stay in the files.
+    entrypoint: ["gaitpref"]
     command: ["router"]
     secrets: [zenoh_users, zenoh_monitor]
     environment:
@@ -115,7 +118,7 @@ services:
     volumes: ["./deploy/zenoh/router.json5:/etc/gaitpref/zenoh/router.json5:ro"]
     ports: ["${GAITPREF_ZENOH_PUBLISH:-127.0.0.1:7447}:7447"]
     healthcheck:
-      test: ["CMD", "gaitpref-env", "python", "-m", "services.local.router", "--check",
+      test: ["CMD", "python", "-m", "services.local.router", "--check",
              "--connect", "tcp/127.0.0.1:7447", "--timeout-s", "3"]
       interval: 10s
       timeout: 90s
