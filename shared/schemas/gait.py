@@ -65,6 +65,7 @@ class SolverOptions(BaseModel):
     print_level: Annotated[int, Field(ge=0, le=12)] = 0
     #: Linearize the closed-loop Poincare map of every solved gait (forward simulation, ~1 s)
     #: and report it in ``GaitResult.stability``; a gait with max |lambda| >= 1 is unstable.
+    #: With ``certify`` on, the certificate computes it (on its own drift walk) either way.
     poincare_stability: bool = True
     #: Certify every converged gait before calling it a success (:class:`GaitCertificate`,
     #: ``services.optimizer_worker.certify``: 30-step drift, Poincare eigenvalues, dense toe
