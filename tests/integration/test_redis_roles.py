@@ -4,8 +4,8 @@ optimizer worker as the ``worker`` user and a client as the ``learner`` user.
 
 A solve goes through with nothing denied (Redis's own ACL LOG, read by a test-only admin user),
 the operator tools may only read experiment records, the default user is off, a broadcast
-``shutdown`` does not stop the worker, and its heartbeat key is there while it runs and
-expires after it is killed.
+``shutdown`` does not stop the worker while ``revoke`` still works, and its heartbeat key is
+there while it runs and expires after it is killed.
 """
 
 from __future__ import annotations
@@ -92,9 +92,22 @@ def test_roles_remote_control_and_heartbeat(acl_redis: RedisServer, tmp_path: Pa
         time.sleep(3.0)
         assert worker.running, worker.log()[-2000:]
         assert "pidbox command error: KeyError('shutdown')" in worker.log()
-        again = submit_batch([[0.45, 0.54, 0.076, -0.6, 0.32]], app=app,
-                             settings=learner).results(timeout_s=150)[0]
-        assert again.error is None, again.error  # still consuming
+        # Still consuming, and revoke (the one command kept) works on these users: the
+        # second of two new solves is revoked while the worker runs the first.
+        handle = submit_batch([[0.45, 0.54, 0.076, -0.6, 0.32], [0.46, 0.54, 0.076, -0.6, 0.32]],
+                              app=app, settings=learner)
+        deadline = time.monotonic() + 60
+        while handle.task_ids[0] not in worker.received() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert handle.task_ids[1] in handle.cancel()
+        deadline = time.monotonic() + 120
+        states: list[str] = []
+        while time.monotonic() < deadline:
+            states = [app.AsyncResult(t).state for t in handle.task_ids]
+            if states == ["SUCCESS", "REVOKED"]:
+                break
+            time.sleep(0.2)
+        assert states == ["SUCCESS", "REVOKED"]
         app.close()
 
         node = f"{worker.name}@localhost"
