@@ -18,9 +18,11 @@ from __future__ import annotations
 import socket
 import sys
 
+import redis
+
 from services.optimizer_worker.settings import WorkerSettings
 from shared import keys
-from shared.redis_client import TRANSIENT_REDIS_ERRORS, redis_client
+from shared.redis_client import redis_client
 
 
 def worker_alive(settings: WorkerSettings, *, hostname: str) -> list[str]:
@@ -47,8 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     hostname = socket.gethostname()
     try:
         nodes = worker_alive(WorkerSettings(), hostname=hostname)
-    except TRANSIENT_REDIS_ERRORS as exc:
-        print(f"the broker is unreachable: {exc}", file=sys.stderr)
+    except redis.exceptions.RedisError as exc:  # unreachable, or the credentials refused
+        print(f"the broker is unreachable or refused this worker's user: {exc}",
+              file=sys.stderr)
         return 1
     if not nodes:
         print(f"no heartbeat of a Celery worker @{hostname} "
