@@ -4,7 +4,9 @@ the failed-gait policy, idempotence, atomic storage and resuming.
 The experiments here start from stored records (a batch whose trials are done), so the service
 resumes them at the operator prompt; solving and running gaits is covered by
 ``tests/integration/test_experiment.py`` and ``tests/e2e/test_loop.py``. The solve client and
-the robot client are the real ones (Celery app, zenoh session), never called by these tests.
+the robot client are the real ones (Celery app, zenoh session), never called by these tests,
+except by the certified-only tests at the end: their gaits come from the real gait cache and
+run on the bridge and the simulated robot in this process (``EmbeddedRobot``).
 """
 
 from __future__ import annotations
