@@ -35,9 +35,11 @@ from pydantic_settings import (
 from shared.redis_client import RedisSettings
 from shared.schemas.gait import SolverOptions
 
-#: Seconds between the IPOPT wall-time limit and Celery's hard kill: room to wait briefly for a
+#: Seconds between the IPOPT wall-time limit and Celery's hard kill: the gait certificate (its
+#: simulations may start up to ``solver.CERTIFY_GRACE_S`` = 6 s past the solve's deadline, and
+#: the last one runs to its end: 1-3 s on a quiet core), and room to wait briefly for a
 #: concurrent solve of the same gait, fetch a warm start, serialize and store the result.
-_TASK_OVERHEAD_S = 8.0
+_TASK_OVERHEAD_S = 14.0
 
 #: Flat names of the :class:`RedisSettings` fields (keyword arguments and ``GAITPREF_<NAME>``
 #: environment variables), kept from before the fields were nested under ``redis``.
@@ -157,10 +159,10 @@ class WorkerSettings(OptimizerClientSettings, BaseSettings):
     #: cannot interrupt IPOPT's C code), so a stuck solve ends as a failed result.
     solve_time_limit_s: Annotated[float, Field(gt=0)] = 12.0
     #: Celery's hard ``time_limit`` of a task (the process is killed past it); ``None`` =
-    #: ``solve_time_limit_s`` + 8 s.
+    #: ``solve_time_limit_s`` + 14 s.
     task_time_limit_s: Annotated[float, Field(gt=0)] | None = None
     #: kombu Redis ``visibility_timeout``: an unacknowledged task older than this is re-queued.
-    visibility_timeout_s: Annotated[float, Field(gt=0)] = 24.0
+    visibility_timeout_s: Annotated[float, Field(gt=0)] = 28.0
     #: kombu Redis ``unacked_restore_interval`` (with the throttle at 1): sweep period.
     unacked_restore_interval_s: Annotated[float, Field(gt=0)] = 1.0
     #: Budget for a killed worker's task to run again elsewhere (checked against the above).

@@ -31,7 +31,7 @@ def test_visibility_timeout_must_exceed_the_task_limit() -> None:
     with pytest.raises(ValidationError, match="recovery_budget_s"):
         WorkerSettings(solve_time_limit_s=30.0, visibility_timeout_s=60.0)
     s = WorkerSettings(solve_time_limit_s=30.0, visibility_timeout_s=60.0, recovery_budget_s=70.0)
-    assert s.effective_task_time_limit_s == pytest.approx(38.0)
+    assert s.effective_task_time_limit_s == pytest.approx(44.0)
 
 
 def test_environment_prefix(monkeypatch: pytest.MonkeyPatch) -> None:
