@@ -19,7 +19,11 @@ from shared.schemas.gait import SolverOptions
 
 pytestmark = pytest.mark.integration
 
-OPTIONS = SolverOptions(n_nodes=10)
+# Delivery tests (queues, caches, lost workers): the coarse 10-node mesh alone and no
+# certificate, so that a solve stays far inside the time limits on a loaded machine. The
+# certified solve path is tested in tests/unit/optimizer_worker/test_certify.py and end to end
+# in tests/integration/test_experiment.py and tests/e2e.
+OPTIONS = SolverOptions(n_nodes=10, fine_n_nodes=None, certify=False)
 PASSWORD = "correct-horse-battery"
 A_STAR = [0.44, 0.54, 0.076, -0.6, 0.32]
 
