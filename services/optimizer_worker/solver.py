@@ -357,16 +357,11 @@ class GaitSolver:
         ):
             # the step came out slower than predicted: too coarse a mesh for it
             T = float(sol.x[self.nlp.layout.T])
-            fine = self.fine
-            fine._forwarder.iteration = self._forwarder.iteration
-            refined = fine._run(col.resample(self.nlp, sol.x, fine.nlp), p, None, progress)
-            note = (
-                f"re-solved on the {fine.options.n_nodes}-node mesh: T = {T:.3f} s gives "
-                f"h = {1e3 * T / (self.options.n_nodes - 1):.0f} ms on {self.options.n_nodes} "
-                f"nodes, above max_mesh_interval_s"
-            )
-            sol = _chain(sol, refined, note)
-            mesh = fine
+            sol = self._refine(sol, p, progress, (
+                f"T = {T:.3f} s gives h = {1e3 * T / (self.options.n_nodes - 1):.0f} ms on "
+                f"{self.options.n_nodes} nodes, above max_mesh_interval_s"
+            ))
+            mesh = self.fine
         result = mesh._result(a, p, sol, warm_started=warm_start is not None)
         result = result.model_copy(update={"options_hash": self.options.options_hash()})
         if result.success and self.options.certify:
@@ -375,6 +370,17 @@ class GaitSolver:
             stability = gait_stability(result, self.params, epsilon=self.options.epsilon)
             result = result.model_copy(update={"stability": stability})
         return result
+
+    def _refine(
+        self, sol: _Solution, p: np.ndarray, progress: ProgressCallback | None, why: str
+    ) -> _Solution:
+        """Re-solve ``sol`` of this (coarser) mesh on :attr:`fine`, started from ``sol``
+        resampled; the chained totals, with a note saying why."""
+        fine = self.fine
+        assert fine is not None
+        fine._forwarder.iteration = self._forwarder.iteration
+        refined = fine._run(col.resample(self.nlp, sol.x, fine.nlp), p, None, progress)
+        return _chain(sol, refined, f"re-solved on the {fine.options.n_nodes}-node mesh: {why}")
 
     def _certified(
         self,
@@ -408,14 +414,10 @@ class GaitSolver:
             and self.fine is not None
             and time.perf_counter() < deadline
         ):
-            fine = self.fine
-            fine._forwarder.iteration = self._forwarder.iteration
-            refined = fine._run(col.resample(self.nlp, sol.x, fine.nlp), p, None, progress)
-            note = (
-                f"re-solved on the {fine.options.n_nodes}-node mesh: drifted in forward "
-                f"simulation on {self.options.n_nodes} nodes"
+            refined = self._refine(
+                sol, p, progress, f"drifted in forward simulation on {self.options.n_nodes} nodes"
             )
-            again = fine._result(a, p, _chain(sol, refined, note), warm_started=result.warm_started)
+            again = self.fine._result(a, p, refined, warm_started=result.warm_started)
             again = again.model_copy(update={"options_hash": self.options.options_hash()})
             if again.success:
                 result = certified(again)
