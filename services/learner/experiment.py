@@ -50,7 +50,13 @@ from services.learner.linecospar import LineCoSparNLP
 from shared import keys
 from shared.action_space import ActionSpace
 from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
-from shared.schemas.bridge import GaitCommand, TrialState, TrialSummary, clip_reason
+from shared.schemas.bridge import (
+    GaitCommand,
+    TrialState,
+    TrialSummary,
+    clip_reason,
+    payload_excerpt,
+)
 from shared.schemas.experiment import (
     ExperimentConfig,
     ExperimentError,
@@ -654,7 +660,7 @@ class ExperimentService:
         err = ExperimentError(
             experiment_id=self.experiment_id, key_expr=key_expr, field=clip_reason(exc.field),
             problem=clip_reason(exc.problem), fix=clip_reason(exc.fix), message_id=message_id,
-            payload_excerpt=repr(payload[:200]), t_unix_s=now,
+            payload_excerpt=payload_excerpt(payload), t_unix_s=now,
         )
         log.warning("preference rejected: %s", clip_reason(str(exc)))
         try:

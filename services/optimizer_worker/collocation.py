@@ -107,9 +107,7 @@ the exact absolute value (``GaitNlp.evaluate``).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -278,8 +276,7 @@ def virtual_constraint_function(params: AmberParams, *, epsilon: float) -> ca.Fu
     th_p = ca.SX.sym("theta_plus")
     th_m = ca.SX.sym("theta_minus")
     dth = th_m - th_p
-    cq = ca.dot(ca.DM(c), q)
-    tau = (cq - th_p) / dth
+    tau = bezier.phase(q, c, th_p, th_m)
     tau_d = ca.dot(ca.DM(c), v) / dth
     tau_dd = ca.dot(ca.DM(c), a) / dth
     b0 = bezier.evaluate(alpha, tau)
@@ -626,27 +623,6 @@ PAPER_ASTAR_SEED = SeedGait(
     action=np.array([0.4398542862689513, 0.542470997444577, 0.07589026659652885,
                      -0.6040205112515971, 0.31901713490754346]),
 )
-
-
-def load_paper_seeds(path: Path) -> list[SeedGait]:
-    """The successfully solved released gaits of a paper JSON (``icra2021/amber_p.json``)."""
-    data = json.loads(Path(path).read_text())
-    seeds = []
-    for entry in data["visited_actions"]:
-        if entry["ipopt"]["status"] != 0:
-            continue
-        tp = entry["trajectory_params"]
-        phip_f, phip_0 = entry["pposition"]
-        seeds.append(
-            SeedGait(
-                alpha=bezier.paper_to_project_alpha(entry["bezier"]["matrix"]),
-                theta_plus=float(phip_0),
-                theta_minus=float(phip_f),
-                step_time_s=float(tp["T_v1"]),
-                action=np.asarray(entry["action"], dtype=float),
-            )
-        )
-    return seeds
 
 
 def guess_from_seed(
