@@ -233,7 +233,9 @@ killed_task_redone() {
   local c
   for c in $(worker_containers); do
     [ "$c" = "$killed_container" ] && continue
-    if docker logs "$c" 2>&1 | grep -q "\[$killed_task\] succeeded"; then
+    # grep reads the whole log (no -q): with pipefail, grep -q exiting at the first match
+    # made docker logs die of SIGPIPE and the pipeline fail although the task was there
+    if docker logs "$c" 2>&1 | grep -F "[$killed_task] succeeded" >/dev/null; then
       log "task $killed_task of the killed worker was solved by ${c:0:12}"
       return 0
     fi
