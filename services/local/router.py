@@ -41,7 +41,7 @@ from pydantic import model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from shared import keys
-from shared.cli import build_settings
+from shared.cli import build_settings, given, run_service
 from shared.errors import InputError, ServiceUnavailableError
 from shared.zenoh_acl import AccessPolicy
 from shared.zenoh_settings import DEFAULT_ENDPOINT, ZenohSettings, service_defaults
@@ -244,15 +244,7 @@ def router(
                          robot_id=robot_id, experiment=experiment, timeout_s=timeout_s,
                          client=build_settings(CheckSettings, {}).zenoh))
         return
-    overrides: dict[str, object] = {}
-    if listen:
-        overrides["zenoh"] = {"listen": listen}
-    if config_path is not None:
-        overrides["config_path"] = config_path
-    settings = build_settings(RouterSettings, overrides)
-    logging.basicConfig(level=logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    run(settings=settings)
+    run_service(RouterSettings, run, given(zenoh={"listen": listen}, config_path=config_path))
 
 
 def register(app: typer.Typer) -> None:
