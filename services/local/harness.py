@@ -302,17 +302,21 @@ class RedisServer(ManagedProcess):
             tls_ca_certs_path=None if self.tls is None else str(self.tls.ca_path),
         )
 
-    def client(self, **kwargs: Any) -> Any:
-        """A redis-py client of this server (password and CA filled in)."""
-        import redis
+    def client(self, *, socket_timeout_s: float = 2.0,
+               socket_connect_timeout_s: float = 2.0) -> Any:
+        """A :func:`shared.redis_client.redis_client` of this server (password, or
+        :attr:`acl_user`, and CA filled in) that does not retry: a stopped server fails the
+        call at once."""
+        from pydantic import SecretStr
 
-        options: dict[str, Any] = {"password": self.password, "socket_timeout": 2.0,
-                                   "socket_connect_timeout": 2.0}
+        from shared.redis_client import redis_client
+
+        update: dict[str, Any] = {"socket_timeout_s": socket_timeout_s,
+                                  "socket_connect_timeout_s": socket_connect_timeout_s,
+                                  "retry_budget_s": 0.0}
         if self.acl_user is not None:
-            options["username"], options["password"] = self.acl_user
-        if self.tls is not None:
-            options["ssl_ca_certs"] = str(self.tls.ca_path)
-        return redis.Redis.from_url(self.url, **{**options, **kwargs})
+            update["username"], update["password"] = self.acl_user[0], SecretStr(self.acl_user[1])
+        return redis_client(self.settings().model_copy(update=update))
 
     def start(self, *, timeout_s: float = 10.0) -> Self:
         """Start and wait until it answers PING.
@@ -325,7 +329,7 @@ class RedisServer(ManagedProcess):
         self.workdir.mkdir(parents=True, exist_ok=True)
         super().start()
         assert self.proc is not None
-        client = self.client(socket_timeout=0.2, socket_connect_timeout=0.2)
+        client = self.client(socket_timeout_s=0.2, socket_connect_timeout_s=0.2)
         deadline = time.monotonic() + timeout_s
         try:
             while time.monotonic() < deadline and self.proc.poll() is None:
