@@ -36,7 +36,6 @@ more CPU to encode than the robot's control loop). One ``robot/telemetry`` messa
 from __future__ import annotations
 
 import json
-import math
 import struct
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated, Literal
@@ -45,6 +44,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from shared import bezier
 from shared.errors import InputError
 from shared.robot_model import ACTUATED, JOINT_NAMES, AmberParams
 from shared.schemas.gait import BezierGaitFields
@@ -125,14 +125,8 @@ def clip_reason(text: str, limit: int = MAX_REASON_CHARS) -> str:
     return text[: limit - 1] + "\u2026"
 
 
-def _bernstein_matrix(tau: npt.NDArray[np.float64], degree: int = 5) -> npt.NDArray[np.float64]:
-    """``(len(tau), degree + 1)`` Bernstein basis values (for the alpha range check)."""
-    k = np.arange(degree + 1)
-    binom = np.array([math.comb(degree, int(i)) for i in k], dtype=float)
-    return binom * tau[:, None] ** k * (1.0 - tau[:, None]) ** (degree - k)
-
-
-_ALPHA_BASIS = _bernstein_matrix(_ALPHA_CHECK_TAU)
+#: ``(len(_ALPHA_CHECK_TAU), 6)`` Bernstein basis values (for the alpha range check).
+_ALPHA_BASIS = np.stack(bezier.bernstein(_ALPHA_CHECK_TAU), axis=1)
 
 
 def check_alpha(alpha: list[list[float]]) -> list[list[float]]:
