@@ -83,7 +83,6 @@ X0_BASE_X_BOUND_M = 2.0
 X0_BASE_Z_RANGE_M = (0.5, 2.0)
 X0_PITCH_BOUND_RAD = 1.0
 X0_BASE_VELOCITY_BOUND = 3.0
-X0_JOINT_VELOCITY_BOUND_RADPS = 10.0
 _X0_SLACK = 1.01
 #: ``theta = c q`` is the forward hip position [m]: within +-5 m, and the phase range
 #: ``|theta_minus - theta_plus|`` at least 1 mm (a step of the action space is >= 0.1 m).
@@ -183,7 +182,8 @@ def check_x0(x0: list[float]) -> list[float]:
         for lo, hi in zip(params.joint_lower, params.joint_upper, strict=True)
     ]
     bounds += [(-X0_BASE_VELOCITY_BOUND * s, X0_BASE_VELOCITY_BOUND * s)] * 3
-    bounds += [(-X0_JOINT_VELOCITY_BOUND_RADPS * s, X0_JOINT_VELOCITY_BOUND_RADPS * s)] * 4
+    vlim = params.joint_velocity_limit_radps
+    bounds += [(-vlim * s, vlim * s)] * 4
     for i, (x, (lo, hi)) in enumerate(zip(x0, bounds, strict=True)):
         if not lo <= x <= hi:
             name = ("q." if i < 7 else "v.") + JOINT_NAMES[i % 7]
