@@ -499,10 +499,12 @@ class ExperimentService:
             r = got.result
             certified, failures = certification_of(r)
             override = self.config.uncertified_override_by
-            sendable = got.success and certified
-            if r is not None and not certified and _converged(r):
+            # converged, but failed its certificate: sent only under the operator's override
+            uncertified = r is not None and not certified and _converged(r)
+            sendable = certified or (uncertified and self.config.allow_uncertified_gaits)
+            if uncertified:
+                assert r is not None
                 if self.config.allow_uncertified_gaits:
-                    sendable = True
                     log.warning(
                         "experiment %s: gait %s (action %s) is uncertified (%s) and will be "
                         "sent to the robot under the override of %s", self.experiment_id,
@@ -520,7 +522,8 @@ class ExperimentService:
                     "certified": certified, "certificate_failures": failures,
                     "uncertified_override_by": None if certified else override,
                 }
-            elif r is not None and _converged(r):
+            elif uncertified:
+                assert r is not None
                 upd = {
                     "solve_status": "failed", "solve_wall_time_s": r.wall_time_s,
                     "certified": False, "certificate_failures": failures,
