@@ -497,10 +497,8 @@ def submit_batch(
     space = space or ActionSpace.paper_default()
     options = options or settings.solver_options
     requests = make_requests(actions, options=options, space=space)
-    backend_url = settings.resolved_result_backend_url
-    broker_url = settings.resolved_broker_url
-    backend_client = _redis(backend_url, settings)
-    broker_client = backend_client if broker_url == backend_url else _redis(broker_url, settings)
+    backend_client = _redis(settings.resolved_result_backend_url, settings)
+    broker_client = _redis(settings.resolved_broker_url, settings)  # the same one if one URL
     with _reachable("submit_batch", settings):
         run_id = _run_id(broker_client)
 
