@@ -129,16 +129,15 @@ _ALPHA_BASIS = np.stack(bezier.bernstein(_ALPHA_CHECK_TAU), axis=1)
 
 
 def check_alpha(alpha: list[list[float]]) -> list[list[float]]:
-    """Shape, finiteness and range of ``alpha`` ``(4, 6)`` [rad] (rows = actuated joints in q
-    order): every coefficient within :data:`ALPHA_BOUND_RAD`, and the desired output curve
-    ``b(tau)``, tau in [0, 1], within the joint limits of :class:`AmberParams` plus
+    """Finiteness and range of ``alpha`` ``(4, 6)`` [rad] (rows = actuated joints in q order;
+    its shape is checked first by :class:`shared.schemas.gait.BezierGaitFields`): every
+    coefficient within :data:`ALPHA_BOUND_RAD`, and the desired output curve ``b(tau)``, tau in
+    [0, 1], within the joint limits of :class:`AmberParams` plus
     :data:`JOINT_LIMIT_TOLERANCE_RAD`.
 
     Raises:
         ValueError: naming the row, the joint and the fix (pydantic reports it under ``alpha``).
     """
-    if any(len(row) != 6 for row in alpha):
-        raise ValueError("alpha must be 4 rows of 6 Bezier coefficients (alpha_0..alpha_5)")
     a = np.asarray(alpha, dtype=float)
     if not np.all(np.isfinite(a)):
         raise ValueError("alpha must be finite: send the solved gait's coefficients")
