@@ -45,7 +45,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 from pydantic import BaseModel, ConfigDict
 
 from services.optimizer_worker import simulate as sim
@@ -62,7 +61,6 @@ from shared.schemas.gait import (
 )
 
 FloatArray = npt.NDArray[np.float64]
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 #: State indices compared after a step (all but base x, which relabeling removes).
 _RETURN_INDICES = [i for i in range(NX) if i != BASE_X]
 
