@@ -19,11 +19,9 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.errors import InputError
+from shared.robot_model import ACTUATED, NU, NX, PAPER_OUTPUT_ORDER
 
 DEGREE = 5
-#: Outputs (actuated joints) and state size of the planar AMBER-3M gait.
-N_OUTPUTS = 4
-N_STATE = 14
 
 
 def bernstein(tau: Any, degree: int = DEGREE) -> list[Any]:
@@ -98,11 +96,10 @@ def phase(
 def paper_to_project_alpha(alpha_paper: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Reorder released coefficients (rows RK, RH, LH, LK) to project rows (LH, LK, RH, RK)."""
     a = np.asarray(alpha_paper, dtype=float)
-    if a.shape != (4, DEGREE + 1):
-        raise ValueError(f"alpha must be (4, {DEGREE + 1}), got {a.shape}")
-    # project row i <-> q index 3 + i; paper rows are q indices [6, 5, 3, 4]
-    paper_q = [6, 5, 3, 4]
-    return np.stack([a[paper_q.index(3 + i)] for i in range(4)])
+    if a.shape != (NU, DEGREE + 1):
+        raise ValueError(f"alpha must be ({NU}, {DEGREE + 1}), got {a.shape}")
+    # project row i <-> q index ACTUATED[i]; paper row k <-> q index PAPER_OUTPUT_ORDER[k]
+    return np.stack([a[PAPER_OUTPUT_ORDER.index(j)] for j in ACTUATED])
 
 
 @dataclass(frozen=True)
@@ -134,13 +131,13 @@ class BezierGait:
     def __post_init__(self) -> None:
         alpha = np.array(self.alpha, dtype=float)
         x0 = np.array(self.x0, dtype=float)
-        if alpha.shape != (N_OUTPUTS, DEGREE + 1):
+        if alpha.shape != (NU, DEGREE + 1):
             raise InputError(
                 "alpha", f"has shape {alpha.shape}",
-                f"pass ({N_OUTPUTS}, {DEGREE + 1}) Bezier coefficients, rows in q order",
+                f"pass ({NU}, {DEGREE + 1}) Bezier coefficients, rows in q order",
             )
-        if x0.shape != (N_STATE,):
-            raise InputError("x0", f"has shape {x0.shape}", f"pass a ({N_STATE},) state [q; v]")
+        if x0.shape != (NX,):
+            raise InputError("x0", f"has shape {x0.shape}", f"pass a ({NX},) state [q; v]")
         if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(x0))):
             raise InputError("alpha/x0", "are not finite", "pass finite coefficients and state")
         if self.theta_minus == self.theta_plus:
