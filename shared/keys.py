@@ -97,11 +97,18 @@ def _key(
     """``<prefix>/<chunk>/<leaf>``, or :class:`InputError` naming ``field`` or ``leaf``."""
     from shared.errors import InputError
 
-    if not chunk or any(ch in chunk for ch in "/*$?# "):
-        raise InputError(field, f"{chunk!r} is not a single key-expression chunk", fix)
+    _check_chunk(field, chunk, fix)
     if leaf not in leaves:
         raise InputError("leaf", f"{leaf!r} is unknown", f"use one of {leaves}")
     return f"{prefix}/{chunk}/{leaf}"
+
+
+def _check_chunk(field: str, chunk: str, fix: str) -> None:
+    """:class:`InputError` naming ``field`` unless ``chunk`` is one plain key-expression chunk."""
+    from shared.errors import InputError
+
+    if not chunk or any(ch in chunk for ch in "/*$?# "):
+        raise InputError(field, f"{chunk!r} is not a single key-expression chunk", fix)
 
 
 # ---- zenoh + Redis: preference experiments (services/learner/experiment*.py, schemas in
@@ -151,11 +158,7 @@ def preference_key(experiment_id: str, operator: str) -> str:
     Raises:
         InputError: if ``experiment_id`` or ``operator`` is not a single plain chunk.
     """
-    from shared.errors import InputError
-
-    if not operator or any(ch in operator for ch in "/*$?# "):
-        raise InputError("operator", f"{operator!r} is not a single key-expression chunk",
-                         "use letters, digits, '.', '-' or '_' (e.g. 'alice')")
+    _check_chunk("operator", operator, "use letters, digits, '.', '-' or '_' (e.g. 'alice')")
     return f"{experiment_key(experiment_id, EXPERIMENT_PREFERENCE_LEAF)}/{operator}"
 
 
