@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services.optimizer_worker.settings import OptimizerClientSettings
+from services.optimizer_worker.settings import OptimizerClientSettings, fold_flat_fields
 from shared.errors import InputError
 from shared.redis_client import RedisSettings
 from shared.schemas.experiment import ExperimentConfig, ExperimentId
@@ -87,16 +87,6 @@ class ExperimentSettings(BaseSettings):
     @classmethod
     def _fold_flat_urls(cls, data: Any) -> Any:
         """``redis_url`` -> ``redis.url``, ``broker_url`` -> ``optimizer.redis.url``."""
-        if not isinstance(data, dict) or not {"redis_url", "broker_url"} & data.keys():
-            return data
-        data = dict(data)
-        for flat, nested, model, name in (
-            ("redis_url", "redis", RedisSettings, "url"),
-            ("broker_url", "optimizer", OptimizerClientSettings, "broker_url"),
-        ):
-            if flat in data:
-                value = data.get(nested, {})
-                value = dict(value.model_dump() if isinstance(value, model) else value)
-                value[name] = data.pop(flat)
-                data[nested] = value
-        return data
+        data = fold_flat_fields(data, "redis", RedisSettings, {"redis_url": "url"})
+        return fold_flat_fields(data, "optimizer", OptimizerClientSettings,
+                                {"broker_url": "broker_url"})

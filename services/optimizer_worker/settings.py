@@ -22,6 +22,7 @@ A deployment that allows longer solves raises all three and accepts a slower rec
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -52,6 +53,23 @@ _FLAT_REDIS_FIELDS = {
     "tls_keyfile_path": "tls_keyfile_path",
     "connect_timeout_s": "retry_budget_s",
 }
+
+
+def fold_flat_fields(data: Any, nested: str, model: type[BaseModel],
+                     names: Mapping[str, str]) -> Any:
+    """Move the flat keys ``names`` of the input ``data`` of a model into its field ``nested``
+    (a dict or a ``model``), under their names there (``names[flat]``); a
+    ``mode="before"`` validator's body. ``data`` without those keys is returned as it is."""
+    if not isinstance(data, dict) or not names.keys() & data.keys():
+        return data
+    data = dict(data)
+    value = data.get(nested, {})
+    value = dict(value.model_dump() if isinstance(value, model) else value)
+    for flat, name in names.items():
+        if flat in data:
+            value[name] = data.pop(flat)
+    data[nested] = value
+    return data
 
 
 def _default_concurrency() -> int:
@@ -86,16 +104,7 @@ class OptimizerClientSettings(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _fold_flat_redis_fields(cls, data: Any) -> Any:
-        if not isinstance(data, dict) or not _FLAT_REDIS_FIELDS.keys() & data.keys():
-            return data
-        data = dict(data)
-        nested = data.get("redis", {})
-        nested = dict(nested.model_dump() if isinstance(nested, RedisSettings) else nested)
-        for flat, name in _FLAT_REDIS_FIELDS.items():
-            if flat in data:
-                nested[name] = data.pop(flat)
-        data["redis"] = nested
-        return data
+        return fold_flat_fields(data, "redis", RedisSettings, _FLAT_REDIS_FIELDS)
 
     @property
     def resolved_broker_url(self) -> str:
