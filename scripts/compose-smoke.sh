@@ -71,15 +71,9 @@ step() {
 
 # ---- steps ------------------------------------------------------------------------------------
 ensure_tools() {
-  local missing=()
-  command -v dockerd >/dev/null 2>&1 || missing+=(docker.io)
-  command -v docker-compose >/dev/null 2>&1 || missing+=(docker-compose)
-  command -v debootstrap >/dev/null 2>&1 || missing+=(debootstrap)
-  if [ ${#missing[@]} -gt 0 ]; then
-    log "installing ${missing[*]} with apt-get"
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-      --no-install-recommends "${missing[@]}" >/dev/null || return 1
-  fi
+  # docker.io brings docker, containerd, runc, iptables and tini (docker-init)
+  bash scripts/apt-install.sh docker.io:dockerd docker-compose:docker-compose \
+    debootstrap:debootstrap
 }
 
 ensure_dockerd() {
