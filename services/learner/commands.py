@@ -179,9 +179,7 @@ def prefer(
         if not (len(lo) == 1 and lo.isalpha()) or lo == w:
             raise InputError("--loser", f"is {lo!r}",
                              "pass a slot letter other than the winner's (A, B, ...)")
-    zs = build_settings(
-        ExperimentSettings, {"zenoh": {"connect": connect}} if connect else None
-    ).zenoh
+    zs = build_settings(ExperimentSettings, given(zenoh={"connect": connect})).zenoh
     # authenticated as operator-<name> (GAITPREF_EXPERIMENT_ZENOH__USERNAME): send on that
     # operator's own key, the one a locked-down router lets it publish on
     from shared.zenoh_acl import OPERATOR_USER_PREFIX
