@@ -34,14 +34,10 @@ from services.local.harness import (
     CLI_MODULE,
     REPO_ROOT,
     WorkerProcess,
-    bridge_process,
     client_session,
-    endpoint_port,
     gaitpref_process,
-    loopback_endpoint,
-    sim_robot_process,
+    robot_processes,
     wait_alive,
-    wait_port,
 )
 from shared import keys
 from shared.action_space import ActionSpace
@@ -55,7 +51,6 @@ CLI_FROM_ITERATION = 1
 
 
 def test_preference_loop_end_to_end(redis_server: str, tmp_path: Path) -> None:
-    endpoint = loopback_endpoint()
     robot_id = f"e2e-{os.getpid()}"
     eid = f"e2e-{os.getpid()}"
     store = ExperimentStore.from_url(redis_server)
@@ -72,12 +67,9 @@ def test_preference_loop_end_to_end(redis_server: str, tmp_path: Path) -> None:
     cli_done: list[int] = []
     with ExitStack() as stack:
         worker = stack.enter_context(WorkerProcess(redis_server, log_path=tmp_path / "worker.log"))
-        stack.enter_context(bridge_process(endpoint, robot_id, log_path=tmp_path / "bridge.log"))
-        # the robot (a client of the bridge's router) starts once the router listens
-        wait_port(endpoint_port(endpoint))
+        # bridge.log, robot.log; the robot starts once the bridge's router listens
+        endpoint = stack.enter_context(robot_processes(robot_id, logdir=tmp_path))
         session = stack.enter_context(client_session(endpoint))
-        stack.enter_context(sim_robot_process(endpoint, robot_id,
-                                              log_path=tmp_path / "robot.log"))
         wait_alive(session, robot_id)
         worker.wait_ready()
         client = stack.enter_context(ExperimentClient(session, eid))
