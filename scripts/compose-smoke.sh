@@ -52,7 +52,9 @@ killed_task=""
 killed_container=""
 
 log() { printf '%s [smoke] %s\n' "$(date -u +%H:%M:%S)" "$*" >&2; }
-compose() { docker-compose -p "$project" --profile sim --profile tools "$@"; }
+# (an array as well: `timeout` runs a command, not a shell function)
+compose_cmd=(docker-compose -p "$project" --profile sim --profile tools)
+compose() { "${compose_cmd[@]}" "$@"; }
 
 # step NAME FUNCTION: run one step, time it, record PASS/FAIL/SKIP (a function returning 3).
 step() {
@@ -130,11 +132,12 @@ worker_containers() { compose ps -q optimizer_worker; }
 
 # The first worker that received a solve it has not finished: SIGKILL its container.
 kill_worker_mid_solve() {
-  local deadline=$((SECONDS + 180)) c received done_ids
+  local deadline=$((SECONDS + 180)) c logs received done_ids
   while [ $SECONDS -lt $deadline ]; do
     for c in $(worker_containers); do
-      received="$(docker logs "$c" 2>&1 | sed -n 's/.*Task [^[]*\[\([0-9a-f-]*\)\] received.*/\1/p')"
-      done_ids="$(docker logs "$c" 2>&1 | sed -n 's/.*Task [^[]*\[\([0-9a-f-]*\)\] \(succeeded\|failed\|raised\).*/\1/p')"
+      logs="$(docker logs "$c" 2>&1)"
+      received="$(sed -n 's/.*Task [^[]*\[\([0-9a-f-]*\)\] received.*/\1/p' <<<"$logs")"
+      done_ids="$(sed -n 's/.*Task [^[]*\[\([0-9a-f-]*\)\] \(succeeded\|failed\|raised\).*/\1/p' <<<"$logs")"
       for t in $received; do
         if ! grep -qx "$t" <<<"$done_ids"; then
           docker kill -s KILL "$c" >/dev/null || return 1
@@ -158,7 +161,7 @@ prefer_iteration() {
     log "the experiment service has ended: no prompt for iteration $i (the record tells why)"
     return 0
   fi
-  out="$(timeout 600 docker-compose -p "$project" --profile sim --profile tools \
+  out="$(timeout 600 "${compose_cmd[@]}" \
     run --rm -T --no-deps operator prefer --experiment "$EXPERIMENT_ID" \
     --iteration "$i" --winner A --operator smoke --reason "compose smoke" \
     --connect tcp/router:7447 --wait-s 400 --timeout-s 30 2>&1)"
@@ -186,7 +189,7 @@ experiment_finished() {
 }
 
 check_record() {
-  timeout 180 docker-compose -p "$project" --profile sim --profile tools \
+  timeout 180 "${compose_cmd[@]}" \
     run --rm -T --no-deps operator experiment show --id "$EXPERIMENT_ID" --json \
     >"$workdir/record.json" 2>"$workdir/record.err" || { cat "$workdir/record.err" >&2; return 1; }
   python3 - "$workdir/record.json" "$GAITPREF_EXPERIMENT_MAX_ITERATIONS" <<'EOF'
@@ -246,8 +249,7 @@ killed_task_redone() {
 #    while its answer on its own key, sent after them, does.
 unauthenticated_client_refused() {
   local out rc
-  out="$(timeout 120 docker-compose -p "$project" --profile sim --profile tools \
-    run --rm -T --no-deps --entrypoint env operator \
+  out="$(timeout 120 "${compose_cmd[@]}" run --rm -T --no-deps --entrypoint env operator \
     -u GAITPREF_CHECK_ZENOH__USERNAME -u GAITPREF_CHECK_ZENOH__PASSWORD_FILE \
     gaitpref router --check --connect tcp/router:7447 --timeout-s 5 2>&1)"
   rc=$?
@@ -256,7 +258,7 @@ unauthenticated_client_refused() {
     log "an unauthenticated session: exit $rc, not 4 (UNAVAILABLE: refused)"
     return 1
   fi
-  out="$(timeout 120 docker-compose -p "$project" --profile sim --profile tools \
+  out="$(timeout 120 "${compose_cmd[@]}" \
     run --rm -T --no-deps operator router --check --connect tcp/router:7447 --timeout-s 10 2>&1)"
   rc=$?
   if [ $rc -ne 0 ]; then
@@ -265,8 +267,7 @@ unauthenticated_client_refused() {
     return 1
   fi
   log "refused without credentials, accepted as monitor"
-  timeout 120 docker-compose -p "$project" --profile sim --profile tools \
-    run --rm -T --no-deps --entrypoint gaitpref-env operator \
+  timeout 120 "${compose_cmd[@]}" run --rm -T --no-deps --entrypoint gaitpref-env operator \
     python -c "$acl_probe" "$EXPERIMENT_ID" "$GAITPREF_OPERATOR"
 }
 acl_probe='
