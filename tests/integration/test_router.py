@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.local.harness import free_port
+from services.local.harness import loopback_endpoint
 from services.local.router import RouterSettings, check, router_config, run
 from shared import keys
 from shared.errors import InputError, ServiceUnavailableError
@@ -20,7 +20,7 @@ pytestmark = pytest.mark.integration
 
 @pytest.fixture
 def router_endpoint(tmp_path: Path) -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = loopback_endpoint()
     config = tmp_path / "router.json5"
     config.write_text('// what the settings do not model goes here\n{ id: "aaaa1111" }\n')
     settings = RouterSettings(
@@ -58,7 +58,7 @@ def test_check_alive_needs_the_liveliness_token(router_endpoint: str) -> None:
 
 def test_check_without_a_router_fails_within_its_timeout() -> None:
     with pytest.raises(ServiceUnavailableError, match="no zenoh router"):
-        check(connect=[f"tcp/127.0.0.1:{free_port()}"], timeout_s=0.5)
+        check(connect=[loopback_endpoint()], timeout_s=0.5)
 
 
 def test_router_config_refuses_what_cannot_route(tmp_path: Path) -> None:
