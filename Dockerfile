@@ -25,8 +25,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     VIRTUAL_ENV=/opt/gaitpref PATH=/opt/gaitpref/bin:$PATH
 
 # libgomp1: OpenMP runtime of the Pinocchio wheels. A bare Debian base has no Python: then
-# Debian's 3.11 and venv too (the official image has its own).
-RUN python_pkgs="$(command -v python3 >/dev/null 2>&1 || echo python3 python3-venv python3-pip)" \
+# Debian's 3.11 and venv too (the official image has its own; the venv's pip comes from ensurepip).
+RUN python_pkgs="$(command -v python3 >/dev/null 2>&1 || echo python3 python3-venv)" \
     && apt-get update \
     && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
        libgomp1 ca-certificates $python_pkgs \
