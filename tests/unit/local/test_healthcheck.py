@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 
+from services.local.harness import free_port
 from services.local.healthcheck import main
 from shared import keys
 
@@ -33,10 +34,7 @@ def test_worker_is_healthy_only_with_its_own_hosts_heartbeat(
 def test_an_unreachable_broker_is_unhealthy(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    monkeypatch.setenv("GAITPREF_BROKER_URL", f"redis://127.0.0.1:{port}/0")
+    monkeypatch.setenv("GAITPREF_BROKER_URL", f"redis://127.0.0.1:{free_port()}/0")
     monkeypatch.setenv("GAITPREF_CONNECT_TIMEOUT_S", "0")
     assert main(["worker"]) == 1
     assert "unreachable" in capsys.readouterr().err

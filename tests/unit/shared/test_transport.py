@@ -4,33 +4,27 @@ one session configuration (authentication, TLS)."""
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 from typing import Any
 
 import pytest
 from pydantic import SecretStr
 
+from services.local.harness import loopback_endpoint
 from shared.errors import ServiceUnavailableError
 from shared.transport import open_session, zenoh_config
 from shared.zenoh_settings import ZenohSettings
 
 
-def _closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_a_client_without_its_router_is_unavailable_naming_the_endpoint() -> None:
-    endpoint = f"tcp/127.0.0.1:{_closed_port()}"
+    endpoint = loopback_endpoint()
     with pytest.raises(ServiceUnavailableError, match="Fix:") as info:
         open_session(ZenohSettings.client([endpoint]))
     assert endpoint in str(info.value)
 
 
 def test_a_listening_peer_opens_and_closes() -> None:
-    endpoint = f"tcp/127.0.0.1:{_closed_port()}"
+    endpoint = loopback_endpoint()
     with open_session(ZenohSettings(mode="peer", listen=[endpoint])) as session:
         assert str(session.info.zid())
 
@@ -89,7 +83,7 @@ def test_rejections_parse_guard_and_report_on_a_real_session() -> None:
     from shared.schemas.bridge import ErrorReport, TrialControl
     from shared.transport import Rejections, reliable_publisher, undeclare_all
 
-    endpoint = f"tcp/127.0.0.1:{_closed_port()}"
+    endpoint = loopback_endpoint()
     reports: list[ErrorReport] = []
     parsed: list[TrialControl] = []
     malformed: list[tuple[bytes, str]] = []
