@@ -33,8 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from services.local.harness import RedisServer, WorkerProcess  # noqa: E402
-from services.optimizer_worker.celery_app import make_app  # noqa: E402
-from services.optimizer_worker.client import submit_batch  # noqa: E402
+from services.optimizer_worker.client import make_client_app, submit_batch  # noqa: E402
 from services.optimizer_worker.settings import WorkerSettings  # noqa: E402
 from shared.action_space import ActionSpace  # noqa: E402
 from shared.schemas.gait import SolverOptions  # noqa: E402
@@ -78,7 +77,7 @@ def main() -> None:
         tmp = Path(tmpdir)
         url = redis_server.url
         client = redis_server.client()
-        app = make_app(WorkerSettings(redis=redis_server.settings(), solver_options=options))
+        app = make_client_app(WorkerSettings(redis=redis_server.settings(), solver_options=options))
         walls: dict[int, list[float]] = {1: [], 2: []}
         cores: dict[int, list[float]] = {1: [], 2: []}
         cpu_s: dict[int, list[float]] = {1: [], 2: []}
