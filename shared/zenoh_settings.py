@@ -111,7 +111,7 @@ class ZenohSettings(BaseModel):
                 "a TLS router needs its certificate. Fix: set tls_certificate_path and "
                 "tls_private_key_path"
             )
-        tls = self.tls_root_ca_path is not None or self.tls_certificate_path is not None
+        tls = self.tls
         for field, endpoints in (("listen", self.listen), ("connect", self.connect)):
             for ep in endpoints:
                 if tls != ep.startswith("tls/"):
