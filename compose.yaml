@@ -47,7 +47,6 @@ x-gaitpref: &gaitpref
   image: gaitpref:${GAITPREF_IMAGE_TAG:-local}
   restart: unless-stopped
   init: true
-  secrets: [zenoh_monitor]
 
 # Health checks are Python processes (a zenoh session as the `monitor` user, a heartbeat key):
 # every 10 s, so that a small host is not kept busy by them; depends_on waits for them.
