@@ -50,6 +50,11 @@ x-gaitpref: &gaitpref
 
 # Health checks are Python processes (a zenoh session as the `monitor` user, a heartbeat key):
 # every 10 s, so that a small host is not kept busy by them; depends_on waits for them.
+x-check-timing: &check-timing
+  interval: 10s
+  timeout: 90s
+  retries: 30
+
 x-check-env: &check-env
   GAITPREF_CHECK_ZENOH__USERNAME: monitor
   GAITPREF_CHECK_ZENOH__PASSWORD_FILE: /run/secrets/zenoh_monitor
@@ -119,9 +124,7 @@ services:
     healthcheck:
       test: ["CMD", "python", "-m", "services.local.router", "--check",
              "--connect", "tcp/127.0.0.1:7447", "--timeout-s", "3"]
-      interval: 10s
-      timeout: 90s
-      retries: 30
+      <<: *check-timing
 
   optimizer_worker:
     <<: *gaitpref
@@ -143,9 +146,7 @@ services:
     healthcheck:
       # the worker's heartbeat key (no Celery remote control: workers answer only revoke)
       test: ["CMD", "gaitpref-env", "python", "-m", "services.local.healthcheck", "worker"]
-      interval: 10s
-      timeout: 90s
-      retries: 30
+      <<: *check-timing
 
   robot_bridge:
     <<: *gaitpref
@@ -164,9 +165,7 @@ services:
     healthcheck:
       test: ["CMD", "gaitpref-env", "python", "-m", "services.local.router", "--check", "--connect",
              "tcp/router:7447", "--alive", "bridge", "--robot-id", "${ROBOT_ID:-amber3m-sim}"]
-      interval: 10s
-      timeout: 90s
-      retries: 30
+      <<: *check-timing
 
   sim_robot:
     <<: *gaitpref
@@ -188,9 +187,7 @@ services:
     healthcheck:
       test: ["CMD", "gaitpref-env", "python", "-m", "services.local.router", "--check", "--connect",
              "tcp/router:7447", "--alive", "robot", "--robot-id", "${ROBOT_ID:-amber3m-sim}"]
-      interval: 10s
-      timeout: 90s
-      retries: 30
+      <<: *check-timing
 
   learner:
     <<: *gaitpref
