@@ -226,10 +226,13 @@ class AmberSim:
         self._R[:NV, 1:5] = self._B
         self._pow = np.arange(bezier.DEGREE + 1, dtype=float)
         self._S: dict[int, FloatArray] = {}
+        #: Per stance leg: the actuator (0..3) each output row drives (the PD law's pairing).
+        self._actuator: dict[int, list[int]] = {}
         for leg, (rows, _) in self._maps.items():
             S = np.zeros((4, NV))
             S[np.arange(4), rows] = 1.0
             self._S[leg] = S
+            self._actuator[leg] = [ACTUATED.index(qi) for qi in rows]
         self._gait: _Gait | None = None
         self.state: SimState | None = None
         #: Touchdown-jitter draws (reseeded by every :meth:`load`).
@@ -382,9 +385,8 @@ class AmberSim:
         if g.mode == "io_linearization":
             u = rn.io_linearization(out, acc, g.epsilon)
         else:
-            actuator = [ACTUATED.index(qi) for qi in self._maps[stance][0]]
             u = rn.pd_feedforward(
-                out, acc, actuator, kp=g.kp, kd=g.kd, feedforward=g.feedforward
+                out, acc, self._actuator[stance], kp=g.kp, kd=g.kd, feedforward=g.feedforward
             )
         return np.minimum(np.maximum(u, -self.u_max), self.u_max)
 
