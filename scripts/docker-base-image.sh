@@ -11,8 +11,10 @@ if docker image inspect "$image" >/dev/null 2>&1; then
 fi
 mirror="${DEBIAN_MIRROR:-}"
 if [ -z "$mirror" ]; then
-  # deb822 (URIs: ...) or one-line (deb URL bookworm ...) sources, the first Debian main mirror
-  mirror="$(grep -rhsE '^(URIs:|deb )' /etc/apt/sources.list /etc/apt/sources.list.d/ \
+  # deb822 (URIs: ...) or one-line (deb URL bookworm ...) sources, the first Debian main mirror,
+  # from the files apt reads (not e.g. a disabled foo.sources.disabled)
+  mirror="$(grep -hsE '^(URIs:|deb )' /etc/apt/sources.list /etc/apt/sources.list.d/*.list \
+    /etc/apt/sources.list.d/*.sources \
     | grep -oE 'https?://[^ ]*/debian/?( |$)' | head -n1 | tr -d ' ')" || true
 fi
 mirror="${mirror:-http://deb.debian.org/debian}"
