@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Build the local Debian bookworm base image (default local/debian:bookworm) with debootstrap,
 # for machines that reach Debian's mirror but no container registry (CI). Skipped when the image
-# exists already. Usage: scripts/docker-base-image.sh [IMAGE]   (root; needs debootstrap, docker)
+# exists already. Usage: scripts/docker-base-image.sh [IMAGE]   (root; needs docker; installs
+# debootstrap if missing)
 # The mirror is the one apt already uses here, or $DEBIAN_MIRROR.
 set -euo pipefail
 image="${1:-local/debian:bookworm}"
@@ -18,14 +19,19 @@ if [ -z "$mirror" ]; then
     | grep -oE 'https?://[^ ]*/debian/?( |$)' | head -n1 | tr -d ' ')" || true
 fi
 mirror="${mirror:-http://deb.debian.org/debian}"
-command -v debootstrap >/dev/null 2>&1 || {
-  echo "debootstrap not found: apt-get install -y --no-install-recommends debootstrap" >&2
-  exit 1
-}
+apt_install=(bash "$(dirname "${BASH_SOURCE[0]}")/apt-install.sh")
+"${apt_install[@]}" debootstrap:debootstrap
+include=()
+case "$mirror" in
+  https://*)
+    # an https mirror: debootstrap's wget here and apt in the image need the CA certificates
+    "${apt_install[@]}" ca-certificates:update-ca-certificates
+    include=(--include=ca-certificates) ;;
+esac
 rootfs="$(mktemp -d /tmp/gaitpref-rootfs.XXXXXX)"
 trap 'rm -rf "$rootfs"' EXIT
 echo "debootstrap bookworm from $mirror into $rootfs"
-debootstrap --variant=minbase bookworm "$rootfs" "$mirror" >"$rootfs.log" 2>&1 || {
+debootstrap --variant=minbase "${include[@]}" bookworm "$rootfs" "$mirror" >"$rootfs.log" 2>&1 || {
   tail -n 30 "$rootfs.log" >&2
   exit 1
 }
