@@ -565,14 +565,14 @@ class AmberSim:
                 f"(> {o.max_step_time_factor} x step time): stalled"
             )
         else:
-            knees = self._knee_heights()
+            knees = self._knee_heights(hip_z)
             if min(knees) < RULES.min_knee_height_m:
                 self._fall("a knee touched the ground")
 
-    def _knee_heights(self) -> tuple[float, float]:
+    def _knee_heights(self, hip_z: float) -> tuple[float, float]:
+        """Both knees' heights [m], from the hip height ``hip_z`` [m] at the current state."""
         assert self.state is not None
         q, p = self.state.q.tolist(), self.params
-        hip = rn.hip_height_m(self.state.q, p)
-        left = hip - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[LEFT_HIP])
-        right = hip - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[RIGHT_HIP])
+        left = hip_z - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[LEFT_HIP])
+        right = hip_z - p.thigh_length_m * math.cos(q[BASE_PITCH] + q[RIGHT_HIP])
         return left, right
