@@ -344,9 +344,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"options: {options.model_dump()}")
     t0 = time.perf_counter()
     solver = GaitSolver(params, options)
+    fine = solver.fine  # built on first need: here, to time all meshes together
     build = time.perf_counter() - t0
     print(f"NLP build: {build:.2f} s (n_x={solver.n_x}, n_g={solver.nlp.lbg.size}"
-          + (f"; fine mesh n_x={solver.fine.n_x}" if solver.fine is not None else "") + ")")
+          + (f"; fine mesh n_x={fine.n_x}" if fine is not None else "") + ")")
     solvers = {"after": solver}
     if args.baseline:
         old = options.model_copy(update={

@@ -32,8 +32,9 @@ against 73 with ``mu_init=1e-4`` (one failure) and 81 for a primal-only start.
 Meshes: a step of time ``T`` on ``N`` nodes has the mesh interval ``h = T / (N - 1)``; slow steps
 on the 16-node mesh are under-resolved (a held-out gait with T = 1.37 s, h = 92 ms, walks 2.5 %
 faster than optimized after 30 forward-simulated steps; 24 nodes: 0.18 %). The solver
-therefore builds two meshes once (``SolverOptions.n_nodes`` = 16 and ``fine_n_nodes`` = 24,
-sharing the 10-node coarse start) and picks one per action from the predicted step time
+therefore has two meshes (``SolverOptions.n_nodes`` = 16 and ``fine_n_nodes`` = 24,
+sharing the 10-node coarse start; the 24-node one built on first need, :attr:`GaitSolver.fine`)
+and picks one per action from the predicted step time
 ``step_length / velocity`` (both are actions): the fine mesh when ``T / (n_nodes - 1)`` would
 exceed ``max_mesh_interval_s``. A solution on the 16-node mesh whose actual ``T`` exceeds the
 threshold after all is re-solved on the fine mesh from its resampled iterate. A warm start
@@ -255,23 +256,44 @@ class GaitSolver:
                 coarse_nodes=None,
             )
         self._warm = ca.nlpsol("gait_warm", "ipopt", problem, warm)
-        #: The finer mesh for slow steps (shares this solver's coarse start), or None.
-        self.fine: GaitSolver | None = None
+        self._smooth_abs_w = smooth_abs_w
+        #: Options of the finer mesh for slow steps (None: no finer mesh); see :attr:`fine`.
+        self._fine_options: SolverOptions | None = None
         if o.fine_n_nodes is not None and o.fine_n_nodes > o.n_nodes:
-            self.fine = GaitSolver(
+            self._fine_options = o.model_copy(
+                update={"n_nodes": o.fine_n_nodes, "fine_n_nodes": None}
+            )
+        self._fine: GaitSolver | None = None
+        #: This mesh and its coarse start; the fine mesh is built on first need (:attr:`fine`).
+        self.build_time_s = time.perf_counter() - t0
+
+    # ---- public API -----------------------------------------------------------------------
+    @property
+    def fine(self) -> GaitSolver | None:
+        """The finer mesh for slow steps (shares this solver's coarse start), or None.
+
+        Built on first need (about twice the build of the 16-node mesh): a solve whose
+        predicted step time needs it builds it before its wall-time budget starts; a solve that
+        needs it only after a first solution (a slower step than predicted, a drift failure)
+        builds it within its budget. Built or not, the same solve gives the same result.
+        """
+        if self._fine is None and self._fine_options is not None:
+            fine = GaitSolver(
                 self.params,
-                o.model_copy(update={"n_nodes": o.fine_n_nodes, "fine_n_nodes": None}),
+                self._fine_options,
                 seeds=self.seeds,
                 action_space=self.action_space,
-                smooth_abs_w=smooth_abs_w,
+                smooth_abs_w=self._smooth_abs_w,
                 coarse_nodes=None,
             )
             # its cold start: this solver's coarse start, or this mesh itself when it is the
             # coarse one (n_nodes <= coarse_nodes)
-            self.fine._coarse = self._coarse if self._coarse is not None else self
-        self.build_time_s = time.perf_counter() - t0
+            fine._coarse = self._coarse if self._coarse is not None else self
+            # built during a solve: that solve's deadline (solve() sets it again for the next)
+            fine._forwarder.deadline = self._forwarder.deadline
+            self._fine = fine
+        return self._fine
 
-    # ---- public API -----------------------------------------------------------------------
     @property
     def n_x(self) -> int:
         """Length of the decision vector (of :attr:`WarmStart.x`)."""
@@ -281,9 +303,8 @@ class GaitSolver:
         """The mesh for a step of ``step_time_s`` [s]: this one, or :attr:`fine` when the
         interval ``step_time_s / (n_nodes - 1)`` would exceed ``max_mesh_interval_s``."""
         h = step_time_s / (self.options.n_nodes - 1)
-        if self.fine is not None and h > self.options.max_mesh_interval_s:
-            return self.fine
-        return self
+        fine = self.fine if h > self.options.max_mesh_interval_s else None
+        return fine if fine is not None else self
 
     def predicted_step_time_s(self, action: np.ndarray) -> float:
         """``step_length / velocity`` of the action, within the step-time bounds [s]."""
@@ -329,12 +350,12 @@ class GaitSolver:
         """
         a = self.action_space.check(action)
         p = self.parameters(a)
+        mesh = self.mesh_for(self.predicted_step_time_s(a))  # (may build the fine mesh)
         deadline = time.perf_counter() + self.options.max_wall_time_s
-        for s in (self, self._coarse, self.fine):
+        for s in (self, self._coarse, self._fine):
             if s is not None:
                 s._forwarder.iteration = 0
                 s._forwarder.deadline = deadline
-        mesh = self.mesh_for(self.predicted_step_time_s(a))
         if warm_start is not None:
             fitted = self._fit_warm_start(warm_start, mesh)
             sol = mesh._run(np.asarray(fitted.x, dtype=float), p, fitted, progress)
@@ -351,17 +372,16 @@ class GaitSolver:
         if (
             sol.status == "Solve_Succeeded"
             and mesh is self
-            and self.fine is not None
-            and self.mesh_for(float(sol.x[self.nlp.layout.T])) is self.fine
+            and self._fine_options is not None
             and time.perf_counter() < deadline
+            and self.mesh_for(float(sol.x[self.nlp.layout.T])) is not self
         ):
             # the step came out slower than predicted: too coarse a mesh for it
             T = float(sol.x[self.nlp.layout.T])
-            sol = self._refine(sol, p, progress, (
+            sol, mesh = self._refine(sol, p, progress, (
                 f"T = {T:.3f} s gives h = {1e3 * T / (self.options.n_nodes - 1):.0f} ms on "
                 f"{self.options.n_nodes} nodes, above max_mesh_interval_s"
             ))
-            mesh = self.fine
         result = mesh._result(a, p, sol, warm_started=warm_start is not None)
         result = result.model_copy(update={"options_hash": self.options.options_hash()})
         if result.success and self.options.certify:
@@ -373,14 +393,15 @@ class GaitSolver:
 
     def _refine(
         self, sol: _Solution, p: np.ndarray, progress: ProgressCallback | None, why: str
-    ) -> _Solution:
+    ) -> tuple[_Solution, GaitSolver]:
         """Re-solve ``sol`` of this (coarser) mesh on :attr:`fine`, started from ``sol``
-        resampled; the chained totals, with a note saying why."""
+        resampled: the chained totals, with a note saying why, and the fine mesh."""
         fine = self.fine
         assert fine is not None
         fine._forwarder.iteration = self._forwarder.iteration
         refined = fine._run(col.resample(self.nlp, sol.x, fine.nlp), p, None, progress)
-        return _chain(sol, refined, f"re-solved on the {fine.options.n_nodes}-node mesh: {why}")
+        note = f"re-solved on the {fine.options.n_nodes}-node mesh: {why}"
+        return _chain(sol, refined, note), fine
 
     def _certified(
         self,
@@ -411,13 +432,13 @@ class GaitSolver:
             not cert.certified
             and drift_failed(cert)
             and mesh is self
-            and self.fine is not None
+            and self._fine_options is not None
             and time.perf_counter() < deadline
         ):
-            refined = self._refine(
+            refined, fine = self._refine(
                 sol, p, progress, f"drifted in forward simulation on {self.options.n_nodes} nodes"
             )
-            again = self.fine._result(a, p, refined, warm_started=result.warm_started)
+            again = fine._result(a, p, refined, warm_started=result.warm_started)
             again = again.model_copy(update={"options_hash": self.options.options_hash()})
             if again.success:
                 result = certified(again)
