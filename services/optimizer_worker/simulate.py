@@ -326,6 +326,15 @@ class BezierController:
         """Torque ``u`` ``(4,)`` [N m] at ``q`` ``(nq,)``, ``v`` ``(nv,)``."""
         return self.closed_loop(q, v)[0]
 
+    def state_derivative(self, _t: float, x: FloatArray) -> FloatArray:
+        """``dx/dt = [v; a]`` ``(nx,)`` of the closed-loop stance phase at ``x`` ``(nx,)``.
+
+        The right-hand side ``f(t, x)`` handed to ``solve_ivp`` (the system is autonomous).
+        """
+        q, v = x[:NQ], x[NQ:]
+        _, a, _ = self.closed_loop(q, v)
+        return np.concatenate([v, a])
+
 
 @dataclass(frozen=True)
 class FallLimits:
@@ -461,11 +470,6 @@ def simulate_step(
     )
     mu = p.friction_coefficient
 
-    def rhs(_t: float, x: FloatArray) -> FloatArray:
-        q, v = x[:NQ], x[NQ:]
-        _, a, _ = controller.closed_loop(q, v)
-        return np.concatenate([v, a])
-
     def touchdown(_t: float, x: FloatArray) -> float:
         q = x[:NQ]
         pin.framesForwardKinematics(biped.model, biped.data, q)
@@ -495,7 +499,7 @@ def simulate_step(
     fall.direction = -1  # type: ignore[attr-defined]
 
     sol = solve_ivp(
-        rhs,
+        controller.state_derivative,
         (0.0, t_max),
         x_start,
         method="DOP853",
@@ -591,14 +595,9 @@ def closed_loop_flow(
         raise InputError("x", f"has shape {x.shape}", f"pass a ({NX},) state")
     if dt_s == 0.0:
         return x.copy()
-
-    def rhs(_t: float, xx: FloatArray) -> FloatArray:
-        _, a, _ = controller.closed_loop(xx[:NQ], xx[NQ:])
-        return np.concatenate([xx[NQ:], a])
-
     sol = solve_ivp(
-        rhs, (0.0, float(dt_s)), x, method="DOP853", rtol=opt.rtol, atol=opt.atol,
-        max_step=opt.max_step_s,
+        controller.state_derivative, (0.0, float(dt_s)), x, method="DOP853", rtol=opt.rtol,
+        atol=opt.atol, max_step=opt.max_step_s,
     )
     if not sol.success:
         raise InputError("x", f"the closed loop cannot be integrated: {sol.message}",
