@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
 # apt-install.sh PACKAGE[:COMMAND] ...: install the Debian packages the scripts need on a fresh
-# machine. A PACKAGE:COMMAND is skipped when COMMAND is on PATH already; a bare PACKAGE is always
-# installed. One `apt-get update` (a fresh machine has no package lists), non-interactive,
-# without recommends; as root, else through sudo. Prints nothing when nothing is missing.
+# machine (a library has no command). A PACKAGE:COMMAND is skipped when COMMAND is on PATH
+# already, a bare PACKAGE when dpkg has it installed. One `apt-get update` (a fresh machine has
+# no package lists), non-interactive, without recommends; as root, else through sudo. Prints
+# nothing when nothing is missing.
 set -euo pipefail
 missing=()
 for spec in "$@"; do
   pkg="${spec%%:*}"
   cmd="${spec#*:}"
-  if [ "$cmd" = "$spec" ] || ! command -v "$cmd" >/dev/null 2>&1; then
+  if [ "$cmd" = "$spec" ]; then
+    status="$(dpkg-query -W -f='${db:Status-Status}' "$pkg" 2>/dev/null)" || status=""
+    [ "$status" = installed ] || missing+=("$pkg")
+  elif ! command -v "$cmd" >/dev/null 2>&1; then
     missing+=("$pkg")
   fi
 done
