@@ -17,6 +17,10 @@ for spec in "$@"; do
   fi
 done
 [ ${#missing[@]} -gt 0 ] || exit 0
+if ! command -v apt-get >/dev/null 2>&1; then
+  echo "apt-install.sh: no apt-get here: install ${missing[*]} (Debian package names)" >&2
+  exit 1
+fi
 echo "installing ${missing[*]} with apt-get" >&2
 if [ "$(id -u)" = 0 ]; then
   as_root=()
