@@ -159,22 +159,6 @@ class BezierGait:
         """Phase ``tau(q)`` [-] (:func:`phase`); ``c`` ``(nq,)`` the phase row [m/rad]."""
         return phase(q, c, self.theta_plus, self.theta_minus)
 
-    def phase_rate(self, v: npt.NDArray[np.float64], c: npt.NDArray[np.float64]) -> float:
-        """``d tau / dt = c v / (theta_minus - theta_plus)`` [1/s] at ``v`` ``(nv,)``."""
-        return float((c / self.phase_range) @ v)
-
-    def desired(self, tau: Any) -> Any:
-        """Desired outputs ``y_d(tau)`` ``(4,)`` [rad]."""
-        return evaluate(self.alpha, tau)
-
-    def desired_d1(self, tau: Any) -> Any:
-        """``d y_d / d tau`` ``(4,)`` [rad]."""
-        return evaluate_d1(self.alpha, tau)
-
-    def desired_d2(self, tau: Any) -> Any:
-        """``d^2 y_d / d tau^2`` ``(4,)`` [rad]."""
-        return evaluate_d2(self.alpha, tau)
-
     def wire_fields(self) -> dict[str, Any]:
         """The gait as the JSON-ready fields of the wire schemas (lists and floats)."""
         return {
