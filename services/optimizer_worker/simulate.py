@@ -429,6 +429,11 @@ class IntegratorOptions:
     n_samples: int = 100
 
 
+#: Tolerances of the return map for a Poincare linearization (``rtol`` well below the
+#: finite-difference step).
+POINCARE_INTEGRATOR = IntegratorOptions(rtol=1e-10, atol=1e-10)
+
+
 def _phase_gate(tau: float) -> float:
     # > 0 before mid-step; 0 after: keeps the touchdown event continuous and unarmed early
     return max(0.0, 0.5 - tau) * 10.0
@@ -716,7 +721,7 @@ def poincare_eigenvalues(
         integrator: tolerances (keep ``rtol`` well below ``step``).
         p_star: ``P(z*)`` if already computed with the same integrator (saves one step).
     """
-    integ = integrator or IntegratorOptions(rtol=1e-10, atol=1e-10)
+    integ = integrator or POINCARE_INTEGRATOR
     z_star = pinned_coordinates(np.asarray(x_star, dtype=float))
     n = z_star.size
     jac = np.zeros((n, n))
@@ -789,6 +794,7 @@ def default_controller(
 __all__ = [
     "NX",
     "PINNED",
+    "POINCARE_INTEGRATOR",
     "BezierController",
     "FallLimits",
     "IntegratorOptions",

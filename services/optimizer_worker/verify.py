@@ -413,8 +413,8 @@ def simulate_gait(
 #: Iterate the return map until ``|P(z) - z|_inf`` is below this [rad, rad/s] (module docstring).
 FIXED_POINT_TOLERANCE = 1e-3
 MAX_SETTLE_STEPS = 10
-#: Tolerances of the return map (``rtol`` well below the finite-difference step).
-POINCARE_INTEGRATOR = sim.IntegratorOptions(rtol=1e-10, atol=1e-10)
+#: Tolerances of the return map (:data:`.simulate.POINCARE_INTEGRATOR`).
+POINCARE_INTEGRATOR = sim.POINCARE_INTEGRATOR
 
 
 def stability_of(
