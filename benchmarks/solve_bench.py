@@ -44,6 +44,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from services.optimizer_worker import collocation as col  # noqa: E402
 from services.optimizer_worker.solver import GaitSolver  # noqa: E402
 from shared import released_gaits  # noqa: E402
 from shared.action_space import ActionSpace  # noqa: E402
@@ -108,8 +109,8 @@ def _drift(result: GaitResult, params: AmberParams, n_steps: int, epsilon: float
 
 
 def _impact_ratio(r: GaitResult) -> float:
-    fx, fz = r.trajectory.impact_impulse_ns if r.trajectory is not None else (0.0, 1.0)
-    return abs(fx) / max(fz, 1e-12)
+    impulse = r.trajectory.impact_impulse_ns if r.trajectory is not None else (0.0, 1.0)
+    return float(col.friction_ratio(impulse))
 
 
 def _record(r: GaitResult) -> dict[str, object]:

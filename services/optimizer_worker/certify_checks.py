@@ -65,7 +65,7 @@ class SwingClearanceCheck:
 def clearance_peak_m(result: GaitResult, options: SolverOptions) -> float:
     """The clearance profile's peak ``c_s = min(swing_clearance_m, a_2 - delta_2)`` [m]."""
     target = float(result.action[2]) - float(options.delta[2])
-    return float(max(0.0, min(options.swing_clearance_m, target)))
+    return float(col.clearance_peak(options.swing_clearance_m, target))
 
 
 def dense_swing_clearance(
@@ -162,13 +162,11 @@ def friction_use(result: GaitResult) -> FrictionUse:
             "result.trajectory", "is missing", "check a result returned by the solver"
         )
     lam = np.asarray(result.trajectory.contact_force_n, dtype=float)
-    fz = lam[:, 1]
-    ratio = np.abs(lam[:, 0]) / np.maximum(fz, 1e-12)
-    fx_i, fz_i = result.trajectory.impact_impulse_ns
+    ratio = col.friction_ratio(lam)
     return FrictionUse(
         stance_ratio=ratio,
         max_stance_ratio=float(np.max(ratio)),
-        impact_ratio=float(abs(fx_i) / max(fz_i, 1e-12)),
-        min_normal_force_n=float(np.min(fz)),
+        impact_ratio=float(col.friction_ratio(result.trajectory.impact_impulse_ns)),
+        min_normal_force_n=float(np.min(lam[:, 1])),
     )
 

@@ -24,10 +24,10 @@ trapezoidal N = 15: 7.5 %, 25: 7.9 %. Slow steps are the hard case: the slowest 
 15 and 1.9 % at 16; T = 1.17 s gives 7.7 % at 10 and 1.8 % at 13; the fastest (T = 0.35 s)
 0.05 % at 10. Hence Hermite-Simpson with N = 16 (``SolverOptions.n_nodes``, K = 31 points)
 for ordinary steps, and a second, finer mesh (``SolverOptions.fine_n_nodes`` = 24, K = 47) for
-slow ones: :class:`services.optimizer_worker.solver.GaitSolver` builds both once and solves on
-the fine one when the mesh interval ``h = T / (N - 1)`` of the coarse one would exceed
-``SolverOptions.max_mesh_interval_s`` (see the solver's module docstring for the measured
-drift).
+slow ones: :class:`services.optimizer_worker.solver.GaitSolver` builds each once (the fine one
+on first need) and solves on the fine one when the mesh interval ``h = T / (N - 1)`` of the
+coarse one would exceed ``SolverOptions.max_mesh_interval_s`` (see the solver's module
+docstring for the measured drift).
 
 Constraints (what an independent verifier recomputes from :class:`GaitTrajectory`)
 ---------------------------------------------------------------------------------
@@ -307,6 +307,16 @@ def friction_cone_function(mu_design: float) -> ca.Function:
     return ca.Function("friction_cone", [force], [cone], ["force"], ["cone"])
 
 
+def friction_ratio(force: npt.ArrayLike) -> Any:
+    """Friction use ``|f_x| / f_z`` [-] of contact forces or impulses (the figure of the cones
+    of constraints 5 and 10; ``f_z`` floored at 1e-12).
+
+    ``force`` ``(..., 2)`` = ``[f_x, f_z]`` [N] or [N s]; returns ``(...)``.
+    """
+    f = np.asarray(force, dtype=float)
+    return np.abs(f[..., 0]) / np.maximum(f[..., 1], 1e-12)
+
+
 def clearance_profile(tau: Any, peak_m: Any) -> Any:
     """Lower bound of the swing-toe height at phase ``tau``: ``peak_m 4 tau (1 - tau)`` [m].
 
@@ -314,6 +324,14 @@ def clearance_profile(tau: Any, peak_m: Any) -> Any:
     Works on numpy and CasADi inputs.
     """
     return peak_m * 4.0 * tau * (1.0 - tau)
+
+
+def clearance_peak(swing_clearance_m: Any, target_m: Any) -> Any:
+    """Peak ``c_s = min(swing_clearance_m, a_2 - delta_2)`` of the clearance profile, at least 0
+    [m]: ``swing_clearance_m`` capped by the clearance target ``target_m = a_2 - delta_2``
+    (constraint 7). Works on floats and CasADi inputs.
+    """
+    return ca.fmax(0.0, ca.fmin(swing_clearance_m, target_m))
 
 
 def swing_clearance_function(dyn: AmberDynamics) -> ca.Function:
@@ -395,7 +413,7 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
     pts = [{n: x[s] for n, s in lay.point(k).items()} for k in range(K)]
     h = T / (N - 1)
     # peak of the swing clearance profile, capped by the clearance target (constraint 7)
-    clearance_peak = ca.fmax(0.0, ca.fmin(structure.swing_clearance_m, action[2] - delta[2]))
+    peak = clearance_peak(structure.swing_clearance_m, action[2] - delta[2])
 
     # ---- objective: MCOT ------------------------------------------------------------------
     if hs:
@@ -470,7 +488,7 @@ def build_nlp(params: AmberParams, structure: NlpStructure) -> GaitNlp:
         cons.add(f"friction[{k}]", cone(lam), -ca.inf, 0.0)
         cons.add(f"phase_rate[{k}]", ca.dot(c, v), MIN_PHASE_RATE_MPS, ca.inf)
         if 0 < k < K - 1:
-            margin = swing(q, vc_k[4], clearance_peak)[1]
+            margin = swing(q, vc_k[4], peak)[1]
             cons.add(f"swing_height[{k}]", margin, 0.0, ca.inf)
 
     # ---- boundary and impact --------------------------------------------------------------

@@ -569,7 +569,7 @@ class GaitSolver:
         T = float(parts["T"])
         lam = parts["lam"]
         fz = lam[:, 1]
-        ratio = np.abs(lam[:, 0]) / np.maximum(fz, 1e-12)
+        ratio = col.friction_ratio(lam)
         times = col.point_times(self.structure, T)
         q, v = parts["q"], parts["v"]
         finite = bool(np.all(np.isfinite(sol.x)))
