@@ -296,7 +296,7 @@ def certify_gait(
         try:
             early_v = _impact_use(biped, sim.closed_loop_flow(ctrl, x_minus, -cfg.timing_offset_s))
             late_v = _impact_use(biped, sim.closed_loop_flow(ctrl, x_minus, cfg.timing_offset_s))
-            timing_note = f"at touchdown {_impact_use(biped, x_minus):.4f}"
+            timing_note = f"at touchdown {done[0].impulse_friction_ratio:.4f}"
         except InputError as exc:
             timing_note = str(exc)
     early = CertificateCheck.of(early_v, "<=", mu, "-", f"touchdown {ms} early; {timing_note}")
