@@ -30,6 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.solve_bench import draw_grid_actions  # noqa: E402
 from services.optimizer_worker.certify import certify_gait, drift_failed  # noqa: E402
 from services.optimizer_worker.solver import GaitSolver  # noqa: E402
 from shared.action_space import ActionSpace  # noqa: E402
@@ -102,9 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     bare_opts = SolverOptions(certify=False, poincare_stability=False)
     bare = GaitSolver(params, bare_opts)
     full: GaitSolver | None = None  # the certify=True solver, built only if a drift fails
-    rng = np.random.default_rng(args.seed)
-    grid = space.grid()
-    actions = grid[rng.choice(len(grid), size=args.n, replace=False)]
+    actions = draw_grid_actions(space, args.n, args.seed)
     actions = actions[args.first - 1 : args.last]  # the same draw, a part of it
     rows: list[dict[str, Any]] = []
     for i, a in enumerate(actions):

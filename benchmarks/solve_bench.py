@@ -70,6 +70,14 @@ def _stats(values: list[float]) -> str:
     )
 
 
+def draw_grid_actions(space: ActionSpace, n: int, seed: int) -> np.ndarray:
+    """``(n, 5)`` distinct grid actions of ``space`` drawn with ``seed`` (the sample of this
+    benchmark and of ``certify_bench.py``)."""
+    rng = np.random.default_rng(seed)
+    grid = space.grid()
+    return grid[rng.choice(len(grid), size=n, replace=False)]
+
+
 def _nearest(action: np.ndarray, solved: list[GaitResult], space: ActionSpace) -> GaitResult:
     d = [np.linalg.norm(space.scaled(action) - space.scaled(r.action)) for r in solved]
     return solved[int(np.argmin(d))]
@@ -359,9 +367,7 @@ def main(argv: list[str] | None = None) -> int:
         solvers = {"before": GaitSolver(params, old), "after": solver}
         print(f"baseline NLP build: {time.perf_counter() - t0:.2f} s; options {old.model_dump()}")
 
-    rng = np.random.default_rng(args.seed)
-    grid = space.grid()
-    actions = grid[rng.choice(len(grid), size=n, replace=False)]
+    actions = draw_grid_actions(space, n, args.seed)
     print(f"\n== {n} seeded grid actions (seed {args.seed}) ==")
     partial = args.json_out.with_suffix(".partial.json") if args.json_out is not None else None
     runs, drift_runs = _run_sample(
