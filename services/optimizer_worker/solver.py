@@ -109,7 +109,7 @@ def design_friction_coefficient(params: AmberParams, options: SolverOptions) -> 
     """
     mu = params.friction_coefficient
     if options.mu_design is None:
-        return DEFAULT_MU_DESIGN_FRACTION * mu
+        return RULES.mu_design(params)
     if options.mu_design > mu:
         raise InputError(
             "options.mu_design",
