@@ -31,7 +31,9 @@ from shared.schemas.gait import SolverOptions
 pytestmark = pytest.mark.integration
 
 ROLES = ("worker", "learner", "operator", "healthcheck")
-OPTIONS = SolverOptions(n_nodes=10)
+# A roles test, not a solver test: the coarse mesh alone and no certificate (as the other
+# worker delivery tests), so that a solve stays far inside the 26 s task limit under load.
+OPTIONS = SolverOptions(n_nodes=10, fine_n_nodes=None, certify=False)
 ACTION = [0.44, 0.54, 0.076, -0.6, 0.32]
 
 
