@@ -438,11 +438,9 @@ class ExperimentService:
     def _trial_command(self, it: IterationRecord, k: int, result: GaitResult,
                        trial_id: str) -> GaitCommand:
         t = it.trials[k]
-        if t.uncertified_override_by is not None and not result.success:
-            # converged but failed its certificate: the operator's override sends it anyway
-            result = result.model_copy(update={"success": True})
         return GaitCommand.from_gait_result(
-            result, trial_id=trial_id, n_steps=self.config.trial_steps, gait_id=t.gait_id
+            result, trial_id=trial_id, n_steps=self.config.trial_steps, gait_id=t.gait_id,
+            allow_uncertified=t.uncertified_override_by is not None,
         )
 
     def _solve_and_run(self, iteration: int, stop: threading.Event) -> None:

@@ -47,7 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from shared import bezier
 from shared.errors import InputError
 from shared.robot_model import ACTUATED, JOINT_NAMES, AmberParams
-from shared.schemas.gait import BezierGaitFields
+from shared.schemas.gait import UNCERTIFIED_STATUS, BezierGaitFields
 
 if TYPE_CHECKING:
     from shared.schemas.gait import GaitResult
@@ -309,13 +309,18 @@ class GaitCommand(BezierGaitFields):
         gains: ControllerGains | None = None,
         perturbations: list[Perturbation] | None = None,
         gait_id: str | None = None,
+        allow_uncertified: bool = False,
     ) -> GaitCommand:
         """Build the command that runs a solved gait.
+
+        ``allow_uncertified``: also run a gait that converged but failed its certificate
+        (status ``Uncertified``), on an operator's explicit override.
 
         Raises:
             InputError: if the solve did not succeed (a failed solve is not a gait to run).
         """
-        if not result.success:
+        overridden = allow_uncertified and result.status == UNCERTIFIED_STATUS
+        if not result.success and not overridden:
             raise InputError(
                 "result.success",
                 f"the solve failed ({result.status}: {result.message})",
