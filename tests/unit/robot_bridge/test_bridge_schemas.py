@@ -22,7 +22,7 @@ from shared.schemas.bridge import (
     decode_telemetry,
     encode_telemetry,
 )
-from shared.schemas.gait import EssentialValues, GaitResult
+from shared.schemas.gait import UNCERTIFIED_STATUS, EssentialValues, GaitResult
 
 
 def _batch(n: int, seed: int = 0, trial_id: str = "trial-1", seq0: int = 7) -> TelemetryBatch:
@@ -157,3 +157,20 @@ def test_payload_excerpt_is_the_repr_of_the_first_bytes_and_fits_every_error_sch
     with pytest.raises(ValidationError, match="payload_excerpt"):
         ErrorReport(robot_id="r", source="bridge", key_expr="k", reason="x",
                     payload_excerpt="x" * 1025, t_unix_s=0.0)
+
+
+def test_an_uncertified_gait_runs_only_on_an_explicit_override(
+    released_a_star: dict[str, Any],
+) -> None:
+    uncertified = _result(False, released_a_star).model_copy(
+        update={"status": UNCERTIFIED_STATUS, "message": "failed checks: drift_velocity"}
+    )
+    with pytest.raises(InputError, match=r"result\.success"):
+        GaitCommand.from_gait_result(uncertified, trial_id="u", n_steps=5)
+    cmd = GaitCommand.from_gait_result(uncertified, trial_id="u", n_steps=5,
+                                       allow_uncertified=True)
+    assert cmd.alpha == uncertified.alpha
+    # the override is for a converged gait that failed its certificate, not for a failed solve
+    with pytest.raises(InputError, match=r"result\.success"):
+        GaitCommand.from_gait_result(_result(False, released_a_star), trial_id="f", n_steps=5,
+                                     allow_uncertified=True)
