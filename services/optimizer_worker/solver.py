@@ -95,7 +95,7 @@ WARM_MAX_ITER = 150
 #: Mesh of the coarse solve a cold solve starts from (see ``GaitSolver._cold_solve``).
 COARSE_NODES = 10
 #: The certificate starts no simulation later than this past the solve's deadline
-#: (``max_wall_time_s``): the workers' Celery hard limit is the solve limit + 8 s [s].
+#: (``max_wall_time_s``): the workers' Celery hard limit is the solve limit + 14 s [s].
 CERTIFY_GRACE_S = 6.0
 #: ``SolverOptions.mu_design = None`` means this fraction of the model's ``mu``.
 DEFAULT_MU_DESIGN_FRACTION = RULES.mu_design_fraction
