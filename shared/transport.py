@@ -4,6 +4,7 @@ the rejections of a robot-protocol node (:class:`Rejections`), the blocking prot
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -186,6 +187,11 @@ def sample_payload(sample: Any) -> bytes:
         return b""
 
 
+#: The largest message a robot-protocol node parses (a gait command is about 1.3 KB); a larger
+#: payload is rejected before it is parsed, so a flood of huge messages costs no parsing.
+MAX_MESSAGE_BYTES = 64 * 1024
+
+
 class Rejections:
     """The messages one node of the robot protocol (the bridge or the robot's controller)
     rejects: each is clipped to a reason, logged, counted and published as an
@@ -242,11 +248,19 @@ class Rejections:
         emergency stop of a malformed ``estop``)."""
         payload = sample_payload(sample)
         try:
+            if len(payload) > MAX_MESSAGE_BYTES:
+                raise ValueError(
+                    f"payload: is {len(payload)} bytes, over the cap of {MAX_MESSAGE_BYTES} bytes "
+                    f"(MAX_MESSAGE_BYTES); fix: send one {model.__name__} message (a gait "
+                    "command is about 1.3 KB)"
+                )
             return parse_json(model, payload), payload
-        except ValueError as exc:
+        except (ValueError, RecursionError) as exc:
             reason = describe_error(exc)
             if on_malformed is not None:
-                on_malformed(payload, reason)
+                # (one nested too deep to read even for the fail-safe is only rejected)
+                with contextlib.suppress(RecursionError):
+                    on_malformed(payload, reason)
             self.reject(str(sample.key_expr), reason, payload)
             return None
 

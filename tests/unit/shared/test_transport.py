@@ -81,7 +81,7 @@ def test_rejections_parse_guard_and_report_on_a_real_session() -> None:
     import time
 
     from shared.schemas.bridge import ErrorReport, TrialControl
-    from shared.transport import Rejections, reliable_publisher, undeclare_all
+    from shared.transport import MAX_MESSAGE_BYTES, Rejections, reliable_publisher, undeclare_all
 
     endpoint = loopback_endpoint()
     reports: list[ErrorReport] = []
@@ -115,20 +115,26 @@ def test_rejections_parse_guard_and_report_on_a_real_session() -> None:
         )
         pub = reliable_publisher(session, "test/r1/control")
         entities.append(pub)
+        huge = '{"command": "estop", "reason": "' + "x" * MAX_MESSAGE_BYTES + '"}'
+        deep = "[" * 5000 + "]" * 5000
         for payload in ('{"command": "estop", "bogus": 1}',
                         TrialControl(command="start").model_dump_json(),
-                        TrialControl(command="stop").model_dump_json()):
+                        TrialControl(command="stop").model_dump_json(), huge, deep):
             got.clear()
             pub.put(payload)
             assert got.wait(5.0), payload
         deadline = time.monotonic() + 5.0
-        while len(reports) < 2 and time.monotonic() < deadline:
+        while len(reports) < 4 and time.monotonic() < deadline:
             time.sleep(0.01)
         undeclare_all(entities)
     assert [c.command for c in parsed] == ["start", "stop"]
-    assert len(malformed) == 1 and b"estop" in malformed[0][0] and "bogus" in malformed[0][1]
-    assert rejections.count == 2
-    assert [r.source for r in reports] == ["robot", "robot"]
+    assert len(malformed) == 3 and b"estop" in malformed[0][0] and "bogus" in malformed[0][1]
+    # an oversized message is refused before parsing, but still honoured as an estop (fail safe)
+    assert malformed[1][0] == huge.encode() and "over the cap" in malformed[1][1]
+    assert malformed[2][0] == deep.encode()
+    assert rejections.count == 4
+    assert [r.source for r in reports] == ["robot"] * 4
     assert "bogus" in reports[0].reason and "estop" in reports[0].payload_excerpt
     assert reports[1].reason == "RuntimeError: handler failed"
+    assert "MAX_MESSAGE_BYTES" in reports[2].reason and "fix:" in reports[2].reason
     assert all(r.key_expr == "test/r1/control" for r in reports)
