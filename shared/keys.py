@@ -223,3 +223,25 @@ def operator_of_preference_key(key_expr: str) -> str | None:
     """The ``<operator>`` of a :func:`preference_key`, or None for the bare preference key."""
     head, sep, operator = key_expr.rpartition(f"/{EXPERIMENT_PREFERENCE_LEAF}/")
     return operator if sep and head.startswith(EXPERIMENTS_PREFIX + "/") and operator else None
+
+
+# ---- Redis: recorded telemetry of experiment trials (services/learner/telemetry_recorder.py) --
+#: Redis (experiment store): ``gaitpref:experiment:<id>:telemetry`` = the set of trial ids whose
+#: telemetry was recorded; ``...:telemetry:<trial_id>`` = a list of binary chunks of that
+#: trial's frames, downsampled (:mod:`services.learner.telemetry_recorder`). Written by the
+#: experiment service (the learner's ACL user, ``~gaitpref:experiment*``), read with ``SMEMBERS``
+#: and ``LRANGE`` (also allowed to the read-only ``operator`` user).
+EXPERIMENT_TELEMETRY_LEAF = "telemetry"
+
+
+def experiment_telemetry_index_key(experiment_id: str, *,
+                                   prefix: str = EXPERIMENT_RECORD_PREFIX) -> str:
+    """Redis set ``gaitpref:experiment:<experiment_id>:telemetry`` of recorded trial ids."""
+    return f"{prefix}:{experiment_id}:{EXPERIMENT_TELEMETRY_LEAF}"
+
+
+def experiment_telemetry_key(experiment_id: str, trial_id: str, *,
+                             prefix: str = EXPERIMENT_RECORD_PREFIX) -> str:
+    """Redis list ``gaitpref:experiment:<experiment_id>:telemetry:<trial_id>`` of one trial's
+    recorded telemetry chunks."""
+    return f"{experiment_telemetry_index_key(experiment_id, prefix=prefix)}:{trial_id}"

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 import redis
@@ -40,7 +40,12 @@ from redis.backoff import NoBackoff
 from redis.retry import Retry
 
 from shared.errors import GaitprefError, InputError, ServiceUnavailableError
-from shared.keys import EXPERIMENT_INDEX_KEY, EXPERIMENT_RECORD_PREFIX
+from shared.keys import (
+    EXPERIMENT_INDEX_KEY,
+    EXPERIMENT_RECORD_PREFIX,
+    experiment_telemetry_index_key,
+    experiment_telemetry_key,
+)
 from shared.redis_client import TRANSIENT_REDIS_ERRORS, RedisSettings, redis_client
 from shared.schemas.experiment import ExperimentRecord
 
@@ -302,3 +307,58 @@ class ExperimentStore:
             pipe.execute()
 
         self._call(drop, "delete")
+
+    # ---- recorded telemetry (services/learner/telemetry_recorder.py) -----------------------
+    def telemetry_index_key(self, experiment_id: str) -> str:
+        return experiment_telemetry_index_key(experiment_id, prefix=self.prefix)
+
+    def telemetry_key(self, experiment_id: str, trial_id: str) -> str:
+        return experiment_telemetry_key(experiment_id, trial_id, prefix=self.prefix)
+
+    def append_telemetry(self, experiment_id: str, chunks: Mapping[str, Sequence[bytes]]
+                         ) -> None:
+        """Append recorded-telemetry ``chunks`` (trial id -> chunks, oldest first) in one round
+        trip, and add the trials to the experiment's set of recorded trials."""
+        def write() -> None:
+            pipe = self.client.pipeline(transaction=False)
+            for trial_id, parts in chunks.items():
+                if parts:
+                    pipe.rpush(self.telemetry_key(experiment_id, trial_id), *parts)
+                    pipe.sadd(self.telemetry_index_key(experiment_id), trial_id)
+            pipe.execute()
+
+        self._call(write, "telemetry")
+
+    def telemetry_trials(self, experiment_id: str) -> list[str]:
+        """The trial ids whose telemetry was recorded, sorted (``SMEMBERS``)."""
+        raw = self._call(
+            lambda: self.client.smembers(self.telemetry_index_key(experiment_id)), "telemetry")
+        return sorted(v.decode() if isinstance(v, bytes) else str(v) for v in raw)
+
+    def load_telemetry(self, experiment_id: str, trial_id: str) -> list[bytes]:
+        """The recorded-telemetry chunks of one trial, oldest first (``LRANGE``; empty if none).
+
+        Raises:
+            InputError: the store's client decodes responses (binary chunks need bytes).
+        """
+        raw = self._call(
+            lambda: self.client.lrange(self.telemetry_key(experiment_id, trial_id), 0, -1),
+            "telemetry")
+        chunks = [v for v in raw if isinstance(v, bytes)]
+        if len(chunks) != len(raw):
+            raise InputError("redis client", "decodes responses to str",
+                             "build the store's client with decode_responses=False")
+        return chunks
+
+    def delete_telemetry(self, experiment_id: str) -> None:
+        """Remove every recorded trial's telemetry of an experiment, and its set."""
+        trials = self.telemetry_trials(experiment_id)
+
+        def drop() -> None:
+            pipe = self.client.pipeline()
+            for trial_id in trials:
+                pipe.delete(self.telemetry_key(experiment_id, trial_id))
+            pipe.delete(self.telemetry_index_key(experiment_id))
+            pipe.execute()
+
+        self._call(drop, "delete telemetry")
