@@ -29,7 +29,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import ndtr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -112,104 +111,237 @@ def method_configs(space: ActionSpace, ablation: bool) -> dict[str, LearnerConfi
     return out
 
 
+@dataclass(frozen=True)
+class Scenario:
+    """The simulated operator and robot.
+
+    Attributes:
+        sigma_op: probit operator noise [normalized utility].
+        fail_rate: probability that a proposed gait fails, independently of its utility.
+        fail_as: how a failure is told: ``"fell"`` (``failed=``: it loses to the walking gait),
+            ``"solve_failed"`` (``solve_failed=``: no comparison, feasibility map) or
+            ``"timed_out"`` (``timed_out=``: nothing recorded against the action).
+        tie_band: the operator says "no preference" when the perceived difference
+            ``U(a) - U(b) + noise`` is within +-``tie_band`` (0 = never).
+    """
+
+    sigma_op: float = 0.05
+    fail_rate: float = 0.0
+    fail_as: str = "solve_failed"
+    tie_band: float = 0.0
+
+
+@dataclass
+class Run:
+    """One learning run: per-iteration arrays of length ``iters``."""
+
+    best_u: FloatArray  # normalized utility of a*
+    samp_u: FloatArray  # mean normalized utility of the batch
+    times: FloatArray  # ask + tell wall time [s]
+    changed: FloatArray  # a* differs from the previous iteration's
+    worse2: FloatArray  # U(a*_i) < U(a*_{i-2}) (nan for i < 2)
+    ties: float = 0.0  # fraction of answers that were "no preference"
+
+
+def _stability(best_actions: list[FloatArray], best_u: FloatArray) -> tuple[FloatArray, FloatArray]:
+    iters = best_u.size
+    changed = np.full(iters, np.nan)
+    worse2 = np.full(iters, np.nan)
+    for i in range(1, iters):
+        changed[i] = float(not np.array_equal(best_actions[i], best_actions[i - 1]))
+        if i >= 2:
+            worse2[i] = float(best_u[i] < best_u[i - 2] - 1e-12)
+    return changed, worse2
+
+
+def _answer(
+    u: FloatArray, op_rng: np.random.Generator, sc: Scenario, walking: list[int],
+    coin_flips: bool,
+) -> tuple[list[tuple[int, int]], list[tuple[int, int]] | None]:
+    """The operator's answer on the walking gaits: ``(prefs, ties)``."""
+    if len(walking) < 2:
+        return [], []
+    a, b = walking[0], walking[1]
+    # probit operator: perceived difference d = U(a) - U(b) + N(0, 2 sigma^2)
+    d = 0.0 if coin_flips else float(u[a] - u[b])
+    d += np.sqrt(2.0) * sc.sigma_op * float(op_rng.standard_normal())
+    if coin_flips:
+        d = float(op_rng.random() - 0.5)
+    if abs(d) < sc.tie_band:
+        return [], [(a, b)]
+    return ([(a, b)] if d > 0 else [(b, a)]), None
+
+
 def run_one(
     space: ActionSpace,
     cfg: LearnerConfig,
     util: Utility,
     seed: int,
     iters: int,
-    sigma_op: float,
+    sigma_op: float | Scenario,
     *,
     coin_flips: bool = False,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+) -> Run:
     """One learning run; ``coin_flips`` makes the operator answer at random (timing)."""
+    sc = sigma_op if isinstance(sigma_op, Scenario) else Scenario(sigma_op=float(sigma_op))
     learner = LineCoSparNLP(space, n_per_iteration=2, random_seed=seed, config=cfg)
     op_rng = np.random.default_rng(10_000 + seed)
+    fail_rng = np.random.default_rng(20_000 + seed)
     best_u = np.empty(iters)
     samp_u = np.empty(iters)
     times = np.empty(iters)
+    best_actions: list[FloatArray] = []
+    n_ties = 0
     for i in range(iters):
         t0 = time.perf_counter()
         batch = learner.ask()
         t1 = time.perf_counter()
         u = util(np.asarray(batch))
-        p = 0.5 if coin_flips else ndtr((u[0] - u[1]) / (np.sqrt(2.0) * sigma_op))
-        pref = [(0, 1)] if op_rng.random() < p else [(1, 0)]
+        fails = [k for k in range(len(batch)) if fail_rng.random() < sc.fail_rate]
+        if i == 0:
+            fails = []  # the first batch walks: every method starts with one comparison
+        walking = [k for k in range(len(batch)) if k not in fails]
+        prefs, ties = _answer(u, op_rng, sc, walking, coin_flips)
+        n_ties += ties is not None and len(ties) > 0
+        kw: dict[str, object] = {}
+        if fails:
+            key = {"fell": "failed", "solve_failed": "solve_failed", "timed_out": "timed_out"}
+            kw[key[sc.fail_as]] = fails
+            if ties is None and not prefs:
+                ties = []
         t2 = time.perf_counter()
-        learner.tell(pref)
+        learner.tell(prefs, ties=ties, **kw)
         t3 = time.perf_counter()
         times[i] = (t1 - t0) + (t3 - t2)
         samp_u[i] = float(np.mean(u))
-        best_u[i] = float(util(learner.best()[None, :])[0])
-    return best_u, samp_u, times
+        best = learner.best()
+        best_actions.append(best)
+        best_u[i] = float(util(best[None, :])[0])
+    changed, worse2 = _stability(best_actions, best_u)
+    return Run(best_u, samp_u, times, changed, worse2, n_ties / iters)
+
+
+#: Seeds the defaults were tuned on (and every earlier tuning, seeds 0-19) ...
+TUNING_SEEDS = tuple(range(0, 20))
+#: ... and the held-out seeds the README's figures are measured on (never tuned on).
+REPORT_SEEDS = tuple(range(1000, 1010))
+TABLE_ITERATIONS = (5, 10, 15, 20, 30, 50)
+
+
+def _seeds(args: argparse.Namespace) -> list[int]:
+    base = TUNING_SEEDS if args.seed_set == "tune" else REPORT_SEEDS
+    n = args.seeds or (5 if args.quick else len(base))
+    if n > len(base):
+        raise SystemExit(f"--seeds {n}: the {args.seed_set} set has {len(base)} seeds")
+    return list(base[:n])
+
+
+def _summary(runs: list[Run], iters: int) -> dict[str, float]:
+    b = np.array([r.best_u for r in runs])
+    out = {f"it{c}": float(b[:, c - 1].mean()) for c in TABLE_ITERATIONS if c <= iters}
+    last = min(30, iters)
+    out["changed"] = float(np.nanmean(np.array([r.changed[1:last] for r in runs])))
+    out["worse2"] = float(np.nanmean(np.array([r.worse2[2:last] for r in runs])))
+    out["ms"] = float(1e3 * np.median(np.array([r.times[max(0, last - 6) : last] for r in runs])))
+    out["ties"] = float(np.mean([r.ties for r in runs]))
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="5 seeds, 30 iterations")
-    ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--seeds", type=int, default=None, help="first N seeds of the seed set")
+    ap.add_argument("--seed-set", choices=("report", "tune"), default="report",
+                    help="report: the held-out seeds 1000-1009 (README); tune: seeds 0-19")
     ap.add_argument("--iters", type=int, default=None)
     ap.add_argument("--sigma-op", type=float, default=0.05, help="operator noise [norm. utility]")
+    ap.add_argument("--fail-rate", type=float, default=0.0,
+                    help="probability that a proposed gait fails (independent of its utility)")
+    ap.add_argument("--fail-as", choices=("fell", "solve_failed", "timed_out"),
+                    default="solve_failed", help="how a failure is told to the learner")
+    ap.add_argument("--tie-band", type=float, default=0.0,
+                    help="'no preference' when the perceived difference is within +-band")
     ap.add_argument("--ablation", action="store_true", help="also the cumulative ablation chain")
     ap.add_argument("--methods", default=None, help="comma-separated subset")
+    ap.add_argument("--botorch", action="store_true",
+                    help="also BoTorch's PairwiseGP + EUBO (needs the bench extra)")
     ap.add_argument("--families", default="bump,two_peak,gp_paper")
     ap.add_argument("--timing-iters", type=int, default=200, help="0 = skip the timing run")
+    ap.add_argument("--no-plots", action="store_true")
     args = ap.parse_args()
-    seeds = args.seeds or (5 if args.quick else 20)
+    seeds = _seeds(args)
     iters = args.iters or (30 if args.quick else 50)
+    scenario = Scenario(sigma_op=args.sigma_op, fail_rate=args.fail_rate, fail_as=args.fail_as,
+                        tie_band=args.tie_band)
     space = ActionSpace.paper_default()
-    methods = method_configs(space, args.ablation)
+    methods: dict[str, LearnerConfig | str] = dict(method_configs(space, args.ablation))
     if args.methods:
         methods = {k: v for k, v in methods.items() if k in args.methods.split(",")}
+    if args.botorch:
+        from benchmarks.botorch_peer import require_botorch
+
+        require_botorch()
+        methods["botorch_eubo"] = "botorch"
     families = args.families.split(",")
-    res: dict[tuple[str, str], tuple[FloatArray, FloatArray, FloatArray]] = {}
+    print(f"seed set '{args.seed_set}': {seeds}; {scenario}", flush=True)
+    res: dict[tuple[str, str], list[Run]] = {}
     t_start = time.perf_counter()
     for fam in families:
-        utils = [make_utility(fam, space, np.random.default_rng(s)) for s in range(seeds)]
+        utils = {s: make_utility(fam, space, np.random.default_rng(s)) for s in seeds}
         for name, cfg in methods.items():
-            runs = [run_one(space, cfg, utils[s], s, iters, args.sigma_op) for s in range(seeds)]
-            res[(fam, name)] = tuple(np.array([r[k] for r in runs]) for k in range(3))  # type: ignore[assignment]
-            b = res[(fam, name)][0]
+            if isinstance(cfg, str):
+                from benchmarks.botorch_peer import run_botorch
+
+                runs = [run_botorch(space, utils[s], s, iters, scenario) for s in seeds]
+            else:
+                runs = [run_one(space, cfg, utils[s], s, iters, scenario) for s in seeds]
+            res[(fam, name)] = runs
+            b = np.array([r.best_u for r in runs])
             print(
                 f"  [{time.perf_counter() - t_start:7.1f}s] {fam:9s} {name:16s} "
+                f"a*@10 {b[:, min(9, iters - 1)].mean():.3f} "
                 f"a*@30 {b[:, min(29, iters - 1)].mean():.3f}",
                 flush=True,
             )
-    checkpoints = [c for c in (10, 20, 30, 50) if c <= iters]
-    print(f"\nnormalized utility of a* (mean +- s.e., {seeds} seeds, sigma_op={args.sigma_op})")
+    checkpoints = [c for c in TABLE_ITERATIONS if c <= iters]
+    print(f"\nnormalized utility of a* (mean +- s.e., seeds {seeds[0]}..{seeds[-1]}, {scenario})")
     hdr = f"{'family':9s} {'method':16s} " + " ".join(f"{'it' + str(c):>13s}" for c in checkpoints)
     print(hdr + f" {'sampled@30':>13s} {'med ms':>7s}")
     for fam in families:
         for name in methods:
-            b, s_u, t = res[(fam, name)]
+            runs = res[(fam, name)]
+            b = np.array([r.best_u for r in runs])
+            s_u = np.array([r.samp_u for r in runs])
+            t = np.array([r.times for r in runs])
             cells = []
             for c in checkpoints:
                 v = b[:, c - 1]
-                cells.append(f"{v.mean():.3f}+-{v.std(ddof=1) / np.sqrt(len(v)):.3f}")
+                se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0
+                cells.append(f"{v.mean():.3f}+-{se:.3f}")
             sv = s_u[:, min(30, iters) - 1]
             print(
                 f"{fam:9s} {name:16s} " + " ".join(f"{c:>13s}" for c in cells)
-                + f" {sv.mean():.3f}+-{sv.std(ddof=1) / np.sqrt(len(sv)):.3f}"
+                + f" {sv.mean():.3f}        "
                 + f" {1e3 * np.median(t):7.1f}"
             )
-    if "default" in methods and "paper" in methods and iters >= 30:
-        print("\ntargets at iteration 30 (default >= 0.9 on smooth families, ahead of paper):")
-        for fam in families:
-            d = res[(fam, "default")][0][:, 29]
-            p = res[(fam, "paper")][0][:, 29]
-            diff = d - p
-            se = np.sqrt(d.var(ddof=1) / d.size + p.var(ddof=1) / p.size)
-            ok = (d.mean() >= 0.9 or fam == "gp_paper") and d.mean() > p.mean()
-            print(f"  {fam:9s} default {d.mean():.3f} paper {p.mean():.3f} "
-                  f"ratio {d.mean() / p.mean():.2f} diff {diff.mean():+.3f}+-{se:.3f} "
-                  f"{'PASS' if ok else 'MISS'}")
-    _plots(res, families, list(methods), iters)
+    print(f"\nall families ({len(families)} x {len(seeds)} runs): a* utility; a* changes / gets "
+          "worse than 2 iterations before (iterations 2..30); ms per ask+tell at 25..30")
+    print("| method | " + " | ".join(str(c) for c in checkpoints)
+          + " | a* changes | worse than i-2 | ms/iter | ties |")
+    print("|---|" + "---|" * (len(checkpoints) + 4))
+    for name in methods:
+        sm = _summary([r for fam in families for r in res[(fam, name)]], iters)
+        print(f"| {name} | " + " | ".join(f"{sm[f'it{c}']:.2f}" for c in checkpoints)
+              + f" | {100 * sm['changed']:.0f} % | {100 * sm['worse2']:.1f} % | {sm['ms']:.0f}"
+              + f" | {100 * sm['ties']:.0f} % |")
+    if not args.no_plots:
+        _plots(res, families, list(methods), iters)
     if args.timing_iters:
         _timing(space, args.timing_iters, args.sigma_op)
 
 
 def _plots(
-    res: dict[tuple[str, str], tuple[FloatArray, FloatArray, FloatArray]],
+    res: dict[tuple[str, str], list[Run]],
     families: list[str],
     names: list[str],
     iters: int,
@@ -227,7 +359,8 @@ def _plots(
             cmap = plt.get_cmap("tab20")
             colors = [cmap(i) for i in range(20)]
             for j, name in enumerate(names):
-                v = res[(fam, name)][k]
+                runs = res[(fam, name)]
+                v = np.array([r.best_u if k == 0 else r.samp_u for r in runs])
                 m, se = v.mean(0), v.std(0, ddof=1) / np.sqrt(v.shape[0])
                 style = ":" if name.startswith("alt:") else "--" if ":" in name else "-"
                 width = 2.2 if name in ("default", "paper") else 1.2
@@ -254,7 +387,7 @@ def _timing(space: ActionSpace, n_iter: int, sigma_op: float) -> None:
         for seed in (123, 124, 125):
             util = make_utility("bump", space, np.random.default_rng(seed))
             ts.append(run_one(space, LearnerConfig(), util, seed, n_iter, sigma_op,
-                              coin_flips=coin)[2])
+                              coin_flips=coin).times)
         t = np.array(ts)
         for c in (10, 50, 100, 200):
             if c <= n_iter:

@@ -74,8 +74,21 @@ class LearnerConfig(BaseModel):
         acquisition: ``"lines"`` (Thompson self-sparring over lines and executed actions) or
             ``"random"`` (uniformly random distinct grid actions: a baseline).
         batch_rule: ``"self_sparring"`` (every action of the batch is a Thompson argmax, the
-            paper) or ``"incumbent"`` (the batch holds ``a*`` and ``n - 1`` Thompson argmaxes
-            over ``S`` without ``a*``).
+            paper), ``"incumbent"`` (the batch holds ``a*`` and ``n - 1`` Thompson argmaxes
+            over ``S`` without ``a*``) or ``"eubo"`` (the pair of ``S`` with the largest
+            expected utility of its best option, :func:`services.learner.thompson.eubo_pair`,
+            over the untempered posterior; a larger batch is completed by Thompson draws).
+        best_switch_z: ``a*`` moves to the rule's new choice only if the posterior mean of the
+            difference exceeds ``best_switch_z`` posterior standard deviations of it (0 = always
+            follow the rule, the paper).
+        lengthscale_prior: ``"uniform"`` (every prior median ``lengthscale_prior_median``) or
+            ``"paper"`` (the paper's lengthscales in normalized units, times
+            ``lengthscale_prior_median / 0.35``; parameters the paper lacks get
+            ``lengthscale_prior_median``); normalized coordinates only.
+        tie_model: likelihood of a "no preference" of weight ``tie_weight``: ``"split"`` (half
+            a win each way) or ``"davidson"`` (Davidson's tie probability,
+            :class:`services.learner.likelihoods.DavidsonTie`).
+        tie_nu: Davidson's ``nu`` (``P(tie)`` at equal utility is ``nu / (2 + nu)``).
         thompson_temperature: posterior draws use ``temperature * cov`` (1 = plain Thompson
             sampling; < 1 exploits more).
         max_thompson_draws: cap on posterior draws per batch.
@@ -108,7 +121,11 @@ class LearnerConfig(BaseModel):
     best_lcb_beta: Annotated[float, Field(ge=0.0)] = 1.0
     best_draws: Annotated[int, Field(ge=1)] = 256
     acquisition: Literal["lines", "random"] = "lines"
-    batch_rule: Literal["self_sparring", "incumbent"] = "self_sparring"
+    batch_rule: Literal["self_sparring", "incumbent", "eubo"] = "self_sparring"
+    best_switch_z: Annotated[float, Field(ge=0.0)] = 0.0
+    lengthscale_prior: Literal["uniform", "paper"] = "uniform"
+    tie_model: Literal["split", "davidson"] = "split"
+    tie_nu: Annotated[float, Field(gt=0.0)] = 1.0
     thompson_temperature: Annotated[float, Field(gt=0.0)] = 0.2
     max_thompson_draws: Annotated[int, Field(ge=1)] = 50
     failed_lose_to_walking: bool = True
@@ -151,7 +168,22 @@ class LearnerConfig(BaseModel):
             "batch_rule": "self_sparring",
             "thompson_temperature": 1.0,
             "best_rule": "mean",
+            "best_switch_z": 0.0,
             "max_thompson_draws": 50,
+            "lengthscale_prior": "uniform",
+            "tie_weight": 0.0,
+            "failed_lose_to_walking": True,
         }
         base.update(overrides)
         return cls.model_validate(base)
+
+    def prior_lengthscale_medians(self, space: ActionSpace) -> tuple[float, ...]:
+        """Prior medians of the lengthscales, one per parameter [``coordinates`` units]."""
+        if self.lengthscale_prior == "paper" and self.coordinates == "normalized":
+            f = self.lengthscale_prior_median / 0.35
+            return tuple(
+                f * PAPER_LENGTHSCALES[n] / float(sp) if n in PAPER_LENGTHSCALES
+                else self.lengthscale_prior_median
+                for n, sp in zip(space.names, space.span, strict=True)
+            )
+        return (self.lengthscale_prior_median,) * space.dim

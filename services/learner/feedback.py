@@ -9,9 +9,13 @@ Policy (:class:`FeedbackPolicy`):
 * a "no preference" between two gaits is recorded; by default it carries no likelihood term
   (``tie_weight = 0``); ``tie_weight = w > 0`` adds ``w/2 log p(a > b) + w/2 log p(b > a)``,
   which pulls the two utilities together;
-* ``failed_lose_to_walking`` (default on): every failed gait of the batch loses to every walking
-  gait of the batch; a preference for a failed gait over a walking one is then a contradiction
-  and is rejected.
+* ``failed_lose_to_walking`` (default on): every failed gait of the batch (``failed``: it fell
+  or was aborted on the robot) loses to every walking gait of the batch; a preference for a
+  failed gait over a walking one is then a contradiction and is rejected;
+* a gait that was never walked because its solve failed (``solve_failed``) or timed out
+  (``timed_out``) says nothing about the operator's taste: no comparison involves it (a
+  preference naming it is rejected) and it is not an executed action; a failed solve goes to the
+  learner's feasibility map, a time-out nowhere.
 
 Every check runs before anything is recorded, so invalid feedback loses no data.
 """
@@ -50,13 +54,22 @@ class BatchFeedback:
         preferences: operator's ``(winner, loser)`` pairs.
         failure_pairs: ``(walking, failed)`` pairs added by the policy (not already stated).
         ties: pairs recorded as "no preference".
-        failed: batch indices of failed gaits.
+        failed: batch indices of failed gaits (they fell: they lose under the policy).
+        solve_failed: batch indices of gaits whose solve failed (never walked).
+        timed_out: batch indices of gaits whose solve timed out (never walked).
     """
 
     preferences: tuple[Pair, ...]
     failure_pairs: tuple[Pair, ...]
     ties: tuple[Pair, ...]
     failed: tuple[int, ...]
+    solve_failed: tuple[int, ...] = ()
+    timed_out: tuple[int, ...] = ()
+
+    @property
+    def not_walked(self) -> tuple[int, ...]:
+        """Batch indices of the gaits that were never walked (no solve)."""
+        return self.solve_failed + self.timed_out
 
 
 def _index(value: Any, field: str, n: int) -> int:
@@ -87,12 +100,27 @@ def _pairs(value: Any, field: str, n: int) -> list[Pair]:
     return out
 
 
+def _indices(value: Any, field: str, n: int) -> list[int]:
+    if value is None:
+        return []
+    if isinstance(value, str | bytes) or not isinstance(value, Iterable):
+        raise InputError(field, f"is {value!r}", "pass a list of batch indices")
+    out: list[int] = []
+    for k, v in enumerate(value):
+        i = _index(v, f"{field}[{k}]", n)
+        if i not in out:
+            out.append(i)
+    return out
+
+
 def parse_feedback(
     batch_size: int,
     prefs: Any,
     *,
     failed: Any = None,
     ties: Any = None,
+    solve_failed: Any = None,
+    timed_out: Any = None,
     policy: FeedbackPolicy,
 ) -> BatchFeedback:
     """Validate the feedback on a batch of ``batch_size`` gaits.
@@ -101,23 +129,43 @@ def parse_feedback(
         batch_size: number of gaits in the batch.
         prefs: ``(winner, loser)`` batch-index pairs; ``[]`` with no ``failed``/``ties`` means
             "no preference" among the whole batch.
-        failed: batch indices of gaits whose solve failed or that fell.
+        failed: batch indices of gaits that fell (or, from callers that do not tell the kinds
+            apart, whose solve failed): they lose under ``failed_lose_to_walking``.
         ties: explicit "no preference" pairs.
+        solve_failed: batch indices of gaits whose solve genuinely failed (never walked).
+        timed_out: batch indices of gaits whose solve timed out (never walked).
         policy: the feedback policy.
 
     Raises:
-        InputError: naming the offending field (``prefs[k][j]``, ``failed[k]``, ``ties[k]``).
+        InputError: naming the offending field (``prefs[k][j]``, ``failed[k]``, ``ties[k]``,
+            ``solve_failed[k]``, ``timed_out[k]``).
     """
     p = _pairs(prefs, "prefs", batch_size)
-    f_list: list[int] = []
-    if failed is not None:
-        if isinstance(failed, str | bytes) or not isinstance(failed, Iterable):
-            raise InputError("failed", f"is {failed!r}", "pass a list of batch indices")
-        for k, v in enumerate(failed):
-            i = _index(v, f"failed[{k}]", batch_size)
-            if i not in f_list:
-                f_list.append(i)
+    f_list = _indices(failed, "failed", batch_size)
+    sf_list = _indices(solve_failed, "solve_failed", batch_size)
+    to_list = _indices(timed_out, "timed_out", batch_size)
     t = [] if ties is None else _pairs(ties, "ties", batch_size)
+    kinds = {"failed": f_list, "solve_failed": sf_list, "timed_out": to_list}
+    seen: dict[int, str] = {}
+    for field, idx in kinds.items():
+        for k, i in enumerate(idx):
+            if i in seen:
+                raise InputError(
+                    f"{field}[{k}]",
+                    f"gait {i} is also in '{seen[i]}'",
+                    "give each gait one outcome: fell (failed), solve_failed or timed_out",
+                )
+            seen[i] = field
+    unwalked = set(sf_list) | set(to_list)
+    for field, pairs in (("prefs", p), ("ties", t)):
+        for k, pair in enumerate(pairs):
+            for i in pair:
+                if i in unwalked:
+                    raise InputError(
+                        f"{field}[{k}]",
+                        f"names gait {i}, which was never walked ({seen[i]})",
+                        "compare only the gaits that were solved and run",
+                    )
     failed_set = set(f_list)
     extra: list[Pair] = []
     if policy.failed_lose_to_walking and failed_set:
@@ -130,10 +178,15 @@ def parse_feedback(
                     "walking ones under this policy)",
                 )
         stated = set(p)
-        walking = [i for i in range(batch_size) if i not in failed_set]
+        walking = [i for i in range(batch_size) if i not in failed_set and i not in unwalked]
         extra = [(w, i) for i in f_list for w in walking if (w, i) not in stated]
     if not p and not f_list and ties is None:
-        t = list(combinations(range(batch_size), 2))
+        t = list(combinations([i for i in range(batch_size) if i not in unwalked], 2))
     return BatchFeedback(
-        preferences=tuple(p), failure_pairs=tuple(extra), ties=tuple(t), failed=tuple(f_list)
+        preferences=tuple(p),
+        failure_pairs=tuple(extra),
+        ties=tuple(t),
+        failed=tuple(f_list),
+        solve_failed=tuple(sf_list),
+        timed_out=tuple(to_list),
     )

@@ -29,7 +29,7 @@ from services.learner.config import LearnerConfig
 from services.learner.feedback import FeedbackPolicy, parse_feedback
 from services.learner.hyperparameters import HyperPrior, fit_hyperparameters
 from services.learner.kernels import SquaredExponentialARD
-from services.learner.likelihoods import make_link
+from services.learner.likelihoods import davidson_tie, make_link
 from services.learner.line_search_space import (
     exclude_points,
     grid_line,
@@ -37,7 +37,7 @@ from services.learner.line_search_space import (
     paper_line,
 )
 from services.learner.preference_gp import Comparisons, LaplacePosterior, laplace_fit
-from services.learner.thompson import self_sparring_batch
+from services.learner.thompson import eubo_pair, self_sparring_batch
 from shared.action_space import ActionSpace
 from shared.errors import InputError
 
@@ -101,17 +101,17 @@ class LineCoSparNLP:
                 "give one lengthscale per action parameter",
             )
         self._link = make_link(cfg.link, cfg.preference_noise)
+        self._tie_term = davidson_tie(cfg.link, cfg.tie_nu)
         self._policy = FeedbackPolicy(
             failed_lose_to_walking=cfg.failed_lose_to_walking, tie_weight=cfg.tie_weight
         )
-        ls = cfg.lengthscales or (cfg.lengthscale_prior_median,) * space.dim
+        medians = cfg.prior_lengthscale_medians(space)
+        ls = cfg.lengthscales or medians
         self._kernel = SquaredExponentialARD(
             signal_variance=cfg.signal_variance, lengthscales=tuple(ls), jitter=cfg.jitter
         )
         self._prior = HyperPrior(
-            lengthscale_median=(cfg.lengthscale_prior_median,) * space.dim
-            if cfg.coordinates == "normalized"
-            else tuple(ls),
+            lengthscale_median=medians if cfg.coordinates == "normalized" else tuple(ls),
             lengthscale_log_sd=cfg.lengthscale_prior_log_sd,
             signal_variance_median=cfg.signal_variance,
             signal_variance_log_sd=cfg.signal_variance_prior_log_sd,
@@ -128,6 +128,9 @@ class LineCoSparNLP:
         #: Grid actions known to give no gait (``(k, dim)``), left out of the line candidates;
         #: empty by default (:meth:`set_known_infeasible`).
         self._known_infeasible: FloatArray = np.empty((0, space.dim))
+        #: Proposed gaits that were never walked: ``(action, "solve_failed" | "timed_out",
+        #: iteration)``; bookkeeping only (the likelihood never sees them).
+        self._not_walked: list[tuple[FloatArray, str, int]] = []
 
     # ---- constructors ----------------------------------------------------------------------
     @classmethod
@@ -235,6 +238,11 @@ class LineCoSparNLP:
         pairs = [(w, l) for w, l, _, _ in self._comparisons]
         weights = [c for _, _, c, _ in self._comparisons]
         tw = self._policy.tie_weight
+        if tw > 0.0 and self._ties and self.config.tie_model == "davidson":
+            return Comparisons.from_pairs(
+                np.asarray(pairs, dtype=np.int64).reshape(-1, 2), weights,
+                ties=self._ties, tie_weights=[tw] * len(self._ties), tie_term=self._tie_term,
+            )
         if tw > 0.0:
             for a, b in self._ties:
                 pairs += [(a, b), (b, a)]
@@ -248,6 +256,20 @@ class LineCoSparNLP:
         return self._post
 
     def _best_index(self, post: LaplacePosterior) -> int:
+        new = self._rule_best_index(post)
+        z_min = self.config.best_switch_z
+        if z_min <= 0.0 or not self._best_history:
+            return new
+        old = self._best_history[-1]
+        if new == old:
+            return new
+        # stay with the incumbent unless the newcomer is ahead by z_min sd of the difference
+        X = solve_triangular(post.chol_b, post.chol_k[[new, old]].T, lower=True)
+        var = float(np.sum((X[:, 0] - X[:, 1]) ** 2))
+        gap = float(post.mean[new] - post.mean[old])
+        return new if gap > z_min * np.sqrt(max(var, 0.0)) else old
+
+    def _rule_best_index(self, post: LaplacePosterior) -> int:
         if self.config.best_rule == "lcb":
             sd = np.sqrt(np.clip(np.diag(post.covariance()), 0.0, None))
             return int(np.argmax(post.mean - self.config.best_lcb_beta * sd))
@@ -357,7 +379,17 @@ class LineCoSparNLP:
         assert cov is not None
         cov = self.config.thompson_temperature * cov
         n_eff = min(n, S.shape[0])
-        if self.config.batch_rule == "incumbent":
+        if self.config.batch_rule == "eubo":
+            # the untempered posterior: EUBO values the real uncertainty
+            idx = eubo_pair(mean, cov / self.config.thompson_temperature)
+            if n_eff > 2:
+                rest = np.array([i for i in range(S.shape[0]) if i not in idx])
+                sub = self_sparring_batch(
+                    mean[rest], cov[np.ix_(rest, rest)], n_eff - 2, self._rng,
+                    max_draws=self.config.max_thompson_draws,
+                )
+                idx += [int(rest[i]) for i in sub]
+        elif self.config.batch_rule == "incumbent":
             best = hist[-1]
             others = np.array([i for i in range(S.shape[0]) if i != best])
             sub = self_sparring_batch(
@@ -380,15 +412,23 @@ class LineCoSparNLP:
         *,
         failed: Any = None,
         ties: Any = None,
+        solve_failed: Any = None,
+        timed_out: Any = None,
     ) -> None:
         """Record the feedback on the pending batch (from :meth:`ask`).
 
         Args:
             prefs: ``(winner, loser)`` pairs of batch indices; ``[]`` (with no ``failed`` and
-                no ``ties``) = no preference among the batch.
-            failed: batch indices of gaits whose solve failed or that fell; under the default
-                policy each loses to every walking gait of the batch.
+                no ``ties``) = no preference among the gaits of the batch that were walked.
+            failed: batch indices of gaits that fell (or were aborted) on the robot; under the
+                default policy each loses to every walking gait of the batch. (Callers that do
+                not tell a failed solve from a fall may pass both here, as before.)
             ties: explicit "no preference" pairs (batch indices).
+            solve_failed: batch indices of gaits whose solve genuinely failed: no comparison,
+                not an executed action, and the action joins :attr:`known_infeasible` (it is
+                never a line candidate again).
+            timed_out: batch indices of gaits whose solve timed out: no comparison and nothing
+                recorded against the action (it may be proposed again).
 
         Raises:
             InputError: no pending batch, or bad feedback (the message names the field); the
@@ -397,10 +437,16 @@ class LineCoSparNLP:
         if self._pending is None:
             raise InputError("batch", "no pending batch", "call ask() before tell()")
         batch = self._pending
-        fb = parse_feedback(len(batch), prefs, failed=failed, ties=ties, policy=self._policy)
+        fb = parse_feedback(
+            len(batch), prefs, failed=failed, ties=ties, solve_failed=solve_failed,
+            timed_out=timed_out, policy=self._policy,
+        )
         # ---- commit (nothing below raises on user input) ----
         local_to_global: list[int] = []
-        for a in batch:
+        for k, a in enumerate(batch):
+            if k in fb.not_walked:
+                local_to_global.append(-1)  # never walked: not an executed action
+                continue
             j = self._index_of(a)
             if j is None:
                 self._actions.append(a.copy())
@@ -415,6 +461,13 @@ class LineCoSparNLP:
             self._comparisons.append((local_to_global[w], local_to_global[l], 1.0, "failed"))
         for t0, t1 in fb.ties:
             self._ties.append((local_to_global[t0], local_to_global[t1]))
+        for kind, idx in (("solve_failed", fb.solve_failed), ("timed_out", fb.timed_out)):
+            for i in idx:
+                self._not_walked.append((batch[i].copy(), kind, self._iteration))
+        infeasible = [batch[i] for i in fb.solve_failed
+                      if not np.any(np.all(self._known_infeasible == batch[i], axis=1))]
+        if infeasible:
+            self._known_infeasible = np.vstack([self._known_infeasible, *infeasible])
         self._pending = None
         self._iteration += 1
         self._refit()
@@ -422,6 +475,8 @@ class LineCoSparNLP:
     def _refit(self) -> None:
         """Hyperparameters (if configured), posterior, and the new ``a*``."""
         self._post = None
+        if not self._actions:  # nothing walked yet (every gait of the batches failed to solve)
+            return
         if self.config.fit_hyperparameters and len(self._comps()) > 0:
             fit = fit_hyperparameters(
                 self._to_kernel(self._executed()),
@@ -505,6 +560,11 @@ class LineCoSparNLP:
         }
         if self._known_infeasible.size:  # absent by default: the same state as before
             state["known_infeasible"] = self._known_infeasible.tolist()
+        if self._not_walked:  # absent until a solve fails or times out (older states load)
+            state["not_walked"] = [
+                {"action": a.tolist(), "kind": kind, "iteration": it}
+                for a, kind, it in self._not_walked
+            ]
         return state
 
     def to_json(self) -> str:
@@ -540,6 +600,10 @@ class LineCoSparNLP:
             obj._rng.bit_generator.state = state["rng"]
             if state.get("known_infeasible"):
                 obj.set_known_infeasible(state["known_infeasible"])
+            obj._not_walked = [
+                (np.asarray(r["action"], dtype=float), str(r["kind"]), int(r["iteration"]))
+                for r in state.get("not_walked", [])
+            ]
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, InputError):
                 raise

@@ -21,6 +21,7 @@ provided for type-II maximum likelihood (:mod:`services.learner.hyperparameters`
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -41,26 +42,53 @@ class Comparisons:
         winners: ``(m,)`` index of the preferred point of each comparison.
         losers: ``(m,)`` index of the other point.
         weights: ``(m,)`` non-negative weight of each likelihood term (1 = one comparison).
+        is_tie: ``(m,)`` the term is a "no preference" between the two points, with the
+            likelihood ``tie_term`` (``None``: no tie terms).
+        tie_term: the tie likelihood (e.g. :class:`services.learner.likelihoods.DavidsonTie`).
     """
 
     winners: IntArray
     losers: IntArray
     weights: FloatArray
+    is_tie: npt.NDArray[np.bool_] | None = None
+    tie_term: TieTerm | None = None
 
     @classmethod
     def from_pairs(
-        cls, pairs: list[tuple[int, int]] | npt.ArrayLike, weights: npt.ArrayLike | None = None
+        cls,
+        pairs: list[tuple[int, int]] | npt.ArrayLike,
+        weights: npt.ArrayLike | None = None,
+        *,
+        ties: list[tuple[int, int]] | npt.ArrayLike | None = None,
+        tie_weights: npt.ArrayLike | None = None,
+        tie_term: TieTerm | None = None,
     ) -> Comparisons:
-        """Build from ``(winner, loser)`` pairs; ``weights`` default to 1."""
+        """Build from ``(winner, loser)`` pairs; ``weights`` default to 1.
+
+        ``ties`` (pairs of points with no preference, weights ``tie_weights``, default 1) need
+        a ``tie_term``; they are appended after the preferences.
+        """
         arr = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         w = np.ones(len(arr)) if weights is None else np.asarray(weights, dtype=float)
         if w.shape != (len(arr),):
             raise InputError("weights", f"has shape {w.shape}", f"pass {len(arr)} weights")
+        t_arr = np.asarray([] if ties is None else ties, dtype=np.int64).reshape(-1, 2)
+        tw = np.ones(len(t_arr)) if tie_weights is None else np.asarray(tie_weights, dtype=float)
+        if tw.shape != (len(t_arr),):
+            raise InputError("tie_weights", f"has shape {tw.shape}", f"pass {len(t_arr)} weights")
+        if len(t_arr) and tie_term is None:
+            raise InputError("tie_term", "is None but ties were given", "pass a tie likelihood")
+        w = np.r_[w, tw]
         if np.any(w < 0.0) or not np.all(np.isfinite(w)):
             raise InputError("weights", "has negative or non-finite entries", "pass weights >= 0")
-        if np.any(arr[:, 0] == arr[:, 1]):
+        if np.any(arr[:, 0] == arr[:, 1]) or np.any(t_arr[:, 0] == t_arr[:, 1]):
             raise InputError("pairs", "contains a pair (i, i)", "compare two different points")
-        return cls(winners=arr[:, 0].copy(), losers=arr[:, 1].copy(), weights=w)
+        both = np.vstack([arr, t_arr])
+        is_tie = np.r_[np.zeros(len(arr), bool), np.ones(len(t_arr), bool)] if len(t_arr) else None
+        return cls(
+            winners=both[:, 0].copy(), losers=both[:, 1].copy(), weights=w, is_tie=is_tie,
+            tie_term=tie_term if len(t_arr) else None,
+        )
 
     def __len__(self) -> int:
         return int(self.winners.size)
@@ -72,8 +100,37 @@ class Comparisons:
                 raise InputError(name, f"index outside [0, {n})", "index the executed actions")
 
 
+class TieTerm(Protocol):
+    """Log-likelihood of a "no preference" as a function of ``z`` (symmetric, log-concave)."""
+
+    def log_lik(self, z: FloatArray) -> FloatArray: ...
+
+    def derivatives(self, z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]: ...
+
+
 def _z(f: FloatArray, comps: Comparisons, scale: float) -> FloatArray:
     return (f[comps.winners] - f[comps.losers]) / scale
+
+
+def _log_lik(z: FloatArray, comps: Comparisons, link: Link) -> FloatArray:
+    """``(m,)`` unweighted log-likelihood of each term."""
+    ll = np.asarray(link.log_lik(z), dtype=float)
+    if comps.is_tie is not None and comps.tie_term is not None:
+        t = comps.is_tie
+        ll = np.where(t, 0.0, ll)
+        ll[t] = comps.tie_term.log_lik(z[t])
+    return ll
+
+
+def _derivatives(
+    z: FloatArray, comps: Comparisons, link: Link
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(d1, d2, d3)`` of each term's log-likelihood in ``z``, ``(m,)`` each."""
+    d1, d2, d3 = (np.array(d, dtype=float) for d in link.derivatives(z))
+    if comps.is_tie is not None and comps.tie_term is not None:
+        t = comps.is_tie
+        d1[t], d2[t], d3[t] = comps.tie_term.derivatives(z[t])
+    return d1, d2, d3
 
 
 def likelihood_terms(
@@ -92,9 +149,9 @@ def likelihood_terms(
     n = f.size
     s = link.scale
     z = _z(f, comps, s)
-    d1, d2, _ = link.derivatives(z)
+    d1, d2, _ = _derivatives(z, comps, link)
     c = comps.weights
-    ll = float(np.sum(c * link.log_lik(z)))
+    ll = float(np.sum(c * _log_lik(z, comps, link)))
     g = np.zeros(n)
     gk = c * d1 / s
     np.add.at(g, comps.winners, gk)
@@ -218,7 +275,8 @@ def laplace_fit(
     def psi(fv: FloatArray) -> tuple[float, FloatArray]:
         a = cho_solve((L, True), fv)
         z = _z(fv, comparisons, link.scale)
-        return 0.5 * float(fv @ a) - float(np.sum(comparisons.weights * link.log_lik(z))), a
+        return 0.5 * float(fv @ a) - float(np.sum(comparisons.weights * _log_lik(
+            z, comparisons, link))), a
 
     value, alpha = psi(f)
     converged = False
@@ -296,7 +354,7 @@ def log_evidence_gradient(
     wi, li = comparisons.winners, comparisons.losers
     var_k = Sigma[wi, wi] + Sigma[li, li] - 2.0 * Sigma[wi, li]
     z = _z(f, comparisons, s)
-    _, _, d3 = link.derivatives(z)
+    _, _, d3 = _derivatives(z, comparisons, link)
     coef = -0.5 * var_k * (-comparisons.weights * d3 / s**3)
     u = np.zeros(n)
     np.add.at(u, wi, coef)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
+from scipy.special import ndtr
 
 from shared.errors import InputError
 
@@ -82,3 +83,49 @@ def self_sparring_batch(
             if len(chosen) == n:
                 break
     return chosen
+
+
+def expected_best_of_pair(mean: FloatArray, cov: FloatArray) -> FloatArray:
+    """``(s, s)`` ``E[max(f_i, f_j)]`` under ``N(mean, cov)`` for every pair ``(i, j)``.
+
+    The expected utility of the best option of a pair (EUBO, Lin et al., "Preference exploration
+    for efficient Bayesian optimization with multiple outcomes", AISTATS 2022), in closed form:
+    with ``d = mean_i - mean_j`` and ``s^2 = var(f_i - f_j)``,
+    ``E[max] = mean_j + d Phi(d / s) + s phi(d / s)``. The diagonal is ``mean_i``.
+    """
+    d = mean[:, None] - mean[None, :]
+    v = np.diag(cov)
+    var = np.clip(v[:, None] + v[None, :] - 2.0 * cov, 1e-300, None)
+    sd = np.sqrt(var)
+    z = d / sd
+    return np.asarray(
+        mean[None, :] + d * ndtr(z) + sd * np.exp(-0.5 * z**2) / np.sqrt(2.0 * np.pi),
+        dtype=float,
+    )
+
+
+def eubo_pair(mean: FloatArray, cov: FloatArray, *, anchor: int | None = None) -> list[int]:
+    """The pair of distinct candidates with the largest expected utility of its best option.
+
+    One comparison of that pair is the one-step Bayes-optimal query for the recommendation
+    (Lin et al., 2022). Ties break toward the lowest indices (deterministic).
+
+    Args:
+        mean: ``(s,)`` posterior mean over the candidates (``s >= 2``).
+        cov: ``(s, s)`` posterior covariance.
+        anchor: if given, the pair must contain this candidate.
+
+    Returns:
+        ``[i, j]`` (``i == anchor`` when given).
+    """
+    s = mean.size
+    if s < 2:
+        raise InputError("mean", f"has {s} candidates", "pass at least two candidates")
+    if cov.shape != (s, s):
+        raise InputError("cov", f"has shape {cov.shape}", f"pass ({s}, {s})")
+    e = expected_best_of_pair(mean, cov)
+    np.fill_diagonal(e, -np.inf)
+    if anchor is not None:
+        return [int(anchor), int(np.argmax(e[anchor]))]
+    k = int(np.argmax(e))
+    return [k // s, k % s]
