@@ -7,7 +7,9 @@ preference sample is parsed and handled by the service, the acknowledgement is p
 exception escape: a malformed message is answered, logged and stored, never a crash.
 
 :func:`run` builds everything from :class:`ExperimentSettings` (Redis store, Celery solve client,
-zenoh session, robot client) and runs the service until stopped.
+zenoh session, robot client) and runs the service until stopped, with a
+:class:`services.learner.telemetry_recorder.TelemetryRecorder` keeping the telemetry of the
+experiment's trials in its store.
 """
 
 from __future__ import annotations
@@ -134,6 +136,7 @@ def run(
     """
     from services.learner.experiment_adapters import CelerySolveClient
     from services.learner.experiment_store import ExperimentStore
+    from services.learner.telemetry_recorder import TelemetryRecorder
     from shared.robot_client import RobotClient
     from shared.transport import open_session
 
@@ -142,7 +145,9 @@ def run(
         settings.redis, require_durable=settings.require_durable_store)
     solver = CelerySolveClient(settings.optimizer)
     with open_session(settings.zenoh) as session, \
-            RobotClient(session, settings.robot_id) as robot:
+            RobotClient(session, settings.robot_id) as robot, \
+            TelemetryRecorder(session, store, experiment_id=settings.experiment_id,
+                              robot_id=settings.robot_id):
         service = ExperimentService(
             experiment_id=settings.experiment_id,
             store=store,

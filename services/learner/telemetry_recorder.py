@@ -394,3 +394,14 @@ class TelemetryRecorder:
             with self._idle:
                 self._pending -= len(items)
                 self._idle.notify_all()
+
+
+def load_recorded(store: ExperimentStore, experiment_id: str) -> dict[str, RecordedTelemetry]:
+    """Every recorded trial of ``experiment_id`` in ``store``: trial id -> its recording.
+
+    Raises:
+        InputError: a stored chunk is malformed.
+        ServiceUnavailableError: Redis unreachable.
+    """
+    return {tid: decode_recorded(tid, store.load_telemetry(experiment_id, tid))
+            for tid in store.telemetry_trials(experiment_id)}

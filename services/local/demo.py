@@ -3,8 +3,9 @@
 The composition root of the embedded system (every process started here is stopped here, by
 pid, with :mod:`services.local.harness`):
 
-* a ``redis-server`` subprocess on a free 127.0.0.1 port, without persistence, in a temporary
-  directory: broker and result backend of the workers, the gait cache and the experiment store;
+* a ``redis-server`` subprocess on a free 127.0.0.1 port in the run folder (its data removed
+  at the end): broker and result backend of the workers, the gait cache and the experiment
+  store (with the recorded telemetry of every trial);
 * one Celery optimizer worker subprocess with ``--workers`` pool processes (``OMP_NUM_THREADS=1``
   each; default :func:`default_workers`) on that Redis;
 * in this process, each on its own zenoh session: the robot bridge (a zenoh router on a free
@@ -17,6 +18,11 @@ The experiment pre-solves the next batch of every possible answer (``--no-presol
 compare without). At the end it prints the figure that matters, answer -> next gait command
 (median, p95: from the preference's arrival at the service to the next batch's first gait
 command handed to the robot client), and ``--summary-json PATH`` writes :func:`demo_summary`.
+It ends with the experiment's report (:mod:`services.learner.report`: the posterior, phase
+portraits from the recorded telemetry, a* and the trials' figures per iteration, the failed
+actions) written to ``--report DIR``, by default ``report/`` in its run folder (a new
+``gaitpref-demo-*`` directory under the system's temporary directory, kept with the logs), and
+prints where it is.
 
 :class:`HiddenUtility` and :class:`SimulatedOperator` are reused by the end-to-end test and the
 turnaround benchmark; :func:`demo` is the Typer command (:func:`register` adds it to an app).
@@ -30,6 +36,7 @@ import logging
 import math
 import os
 import queue
+import shutil
 import tempfile
 import threading
 import time
@@ -181,6 +188,10 @@ class DemoResult:
     utility: HiddenUtility
     #: :func:`demo_summary` of the run.
     summary: dict[str, Any] = dataclasses.field(default_factory=dict)
+    #: The recorded telemetry of the experiment's trials (trial id -> recording).
+    telemetry: dict[str, Any] = dataclasses.field(default_factory=dict)
+    #: The report's ``index.html`` (None: no report written).
+    report_index: Path | None = None
 
 
 def _describe_iteration(record: ExperimentRecord, utility: HiddenUtility) -> str:
@@ -282,6 +293,8 @@ def run_demo(
     summary_json: Path | None = None,
     echo: Callable[[str], None] = print,
     workdir: Path | None = None,
+    report: Path | None = None,
+    write_report: bool = True,
 ) -> DemoResult:
     """Run the embedded system for ``iterations`` iterations; return the stored record.
 
@@ -291,6 +304,11 @@ def run_demo(
         allow_uncertified_by: run uncertified gaits too, under this operator's override (only
             with cheap ``solver_options`` without the certificate, e.g. in tests).
         summary_json: write :func:`demo_summary` there.
+        workdir: the run folder (logs, Redis data, the report); None = a new
+            ``gaitpref-demo-*`` directory under the temporary directory, kept at the end (its
+            Redis data removed).
+        report: the report's directory (None: ``report/`` in the run folder).
+        write_report: write the report at the end (False: only record the telemetry).
 
     Raises:
         ServiceUnavailableError: redis-server missing, or a piece did not start.
@@ -299,6 +317,7 @@ def run_demo(
     from services.learner.experiment_node import run as run_service
     from services.learner.experiment_settings import ExperimentSettings
     from services.learner.experiment_store import ExperimentStore
+    from services.learner.telemetry_recorder import load_recorded
     from services.optimizer_worker.settings import OptimizerClientSettings
     from shared.transport import open_session
     from shared.zenoh_settings import ZenohSettings
@@ -309,7 +328,10 @@ def run_demo(
     n_workers = workers if workers is not None else default_workers()
     load_before = os.getloadavg()
     with ExitStack() as stack:
-        tmp = workdir or Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="gp-demo")))
+        tmp = workdir or Path(tempfile.mkdtemp(prefix="gaitpref-demo-"))
+        if workdir is None:  # runs after the server stops: the run folder keeps logs and report
+            stack.callback(shutil.rmtree, tmp / "redis", ignore_errors=True)
+        (tmp / "redis").mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
         rds = stack.enter_context(RedisServer(tmp / "redis"))
         echo(f"redis-server pid {rds.pid} on {rds.url}")
@@ -349,7 +371,9 @@ def run_demo(
         record = run_service(settings=settings, on_event=on_event)
         if operator.failures:
             echo(f"operator errors: {operator.failures}")
-        stored = ExperimentStore.from_url(rds.url).load(experiment_id) or record
+        store = ExperimentStore.from_url(rds.url)
+        stored = store.load(experiment_id) or record
+        telemetry = load_recorded(store, experiment_id)
         elapsed = time.monotonic() - t0
         summary = demo_summary(
             stored, utility, random_seed=random_seed, workers=n_workers,
@@ -373,7 +397,17 @@ def run_demo(
             summary_json.parent.mkdir(parents=True, exist_ok=True)
             summary_json.write_text(json.dumps(summary, indent=2) + "\n")
             echo(f"summary written to {summary_json}")
-        return DemoResult(record=stored, utility=utility, summary=summary)
+        index = None
+        if write_report:
+            from services.learner.report import write_report as write_report_files
+
+            out = report if report is not None else tmp / "report"
+            files = write_report_files(stored, out, telemetry=telemetry)
+            index = files.index
+            echo(f"report written to {index} ({len(files.figures)} figures, telemetry of "
+                 f"{len(telemetry)} trials)")
+        return DemoResult(record=stored, utility=utility, summary=summary, telemetry=telemetry,
+                          report_index=index)
     raise AssertionError("unreachable")  # pragma: no cover
 
 
@@ -400,13 +434,18 @@ def demo(
     summary_json: Annotated[
         Path | None, typer.Option("--summary-json", help="write a JSON summary of the run")
     ] = None,
+    report: Annotated[
+        Path | None, typer.Option(
+            "--report", help="write the experiment's report (PNGs and index.html) there "
+                             "(default: report/ in the run folder)")
+    ] = None,
 ) -> None:
     """Run the whole loop embedded: redis-server, workers, bridge, robot, operator."""
     logging.basicConfig(level=logging.WARNING)
     run_demo(iterations=iterations, random_seed=seed, trial_steps=trial_steps,
              real_time_factor=real_time_factor, operator_delay_s=operator_delay_s,
              presolve_next=presolve_next, workers=workers, summary_json=summary_json,
-             echo=typer.echo)
+             report=report, echo=typer.echo)
 
 
 def register(app: typer.Typer) -> None:
