@@ -35,6 +35,7 @@ def _register() -> None:
         return
     _registered = True
     from services.learner import commands as learner_commands
+    from services.learner import report_commands
     from services.local import demo, router
     from services.optimizer_worker import commands as optimizer_commands
     from services.optimizer_worker import worker_commands
@@ -44,6 +45,7 @@ def _register() -> None:
     worker_commands.register(app)
     bridge_commands.register(app)
     learner_commands.register(app)
+    report_commands.register(app)
     demo.register(app)
     router.register(app)
 
