@@ -110,6 +110,10 @@ ROBOT_TELEMETRY_LEAF = "robot/telemetry"
 ROBOT_STATUS_LEAF = "robot/status"
 #: controller queryable: replies with ``RobotInfo`` (JSON: robot id, model id, rate).
 ROBOT_INFO_LEAF = "robot/info"
+#: bridge queryable, asked by the learner only (the router's ACL): the query's payload is a
+#: ``TrialQuery`` (JSON: a trial id), the reply a ``TrialQueryReply`` (JSON: running, finished
+#: with its summary, or unknown). A restarted learner asks it for the trial it left.
+TRIAL_QUERY_LEAF = "trial/query"
 #: liveliness tokens: ``alive/robot`` (controller) and ``alive/bridge`` (bridge).
 ALIVE_ROBOT_LEAF = "alive/robot"
 ALIVE_BRIDGE_LEAF = "alive/bridge"
@@ -120,6 +124,7 @@ ROBOT_LEAVES = (
     ESTOP_LEAF,
     TRIAL_STATE_LEAF,
     TRIAL_SUMMARY_LEAF,
+    TRIAL_QUERY_LEAF,
     ERRORS_LEAF,
     ROBOT_GAIT_LEAF,
     ROBOT_CONTROL_LEAF,

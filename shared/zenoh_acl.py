@@ -6,10 +6,11 @@ that :func:`access_control` builds from the key expressions of :mod:`shared.keys
 are roles:
 
 * ``learner`` (the experiment service): gait commands and trial control (``gait``,
-  ``control``), emergency stops (``estop``), and the experiments' ``state`` (also as a
-  queryable), ``ack`` and ``errors``;
+  ``control``), emergency stops (``estop``), the experiments' ``state`` (also as a
+  queryable), ``ack`` and ``errors``; the only one that may query ``trial/query``;
 * ``bridge``: the trial's ``trial/state`` and ``trial/summary``, ``errors``, and the relayed
-  ``robot/gait``, ``robot/control``, ``robot/heartbeat``; the liveliness token ``alive/bridge``;
+  ``robot/gait``, ``robot/control``, ``robot/heartbeat``; the ``trial/query`` queryable; the
+  liveliness token ``alive/bridge``;
 * ``robot`` (the robot-side controller, real or simulated): ``robot/telemetry``,
   ``robot/status``, ``errors``, the ``robot/info`` queryable, the token ``alive/robot``;
 * ``operator-<name>``: ``preference/<name>`` of the experiments :class:`AccessPolicy` lists for
@@ -18,7 +19,8 @@ are roles:
 
 Everything else is denied (``default_permission: deny``): a session of any other user may only
 observe, and a session without valid credentials is refused by the router before any message.
-Every authenticated session may observe: subscribe, query, watch liveliness, and receive what
+Every authenticated session may observe: subscribe, watch liveliness, query the experiments
+and the robots' queryables except the learner's own (:data:`ROBOT_QUERIERS`), and receive what
 is delivered under ``gaitpref/**`` (messages and the declarations of subscribers and
 queryables, without which a publisher stops sending).
 
@@ -66,7 +68,13 @@ ROBOT_TOKEN_OWNERS: dict[str, str] = {
     keys.ALIVE_ROBOT_LEAF: ROBOT_USER,
 }
 #: Queryables: the one role that may answer each.
-ROBOT_QUERYABLE_OWNERS: dict[str, str] = {keys.ROBOT_INFO_LEAF: ROBOT_USER}
+ROBOT_QUERYABLE_OWNERS: dict[str, str] = {
+    keys.ROBOT_INFO_LEAF: ROBOT_USER,
+    keys.TRIAL_QUERY_LEAF: BRIDGE_USER,
+}
+#: Queryables only these roles may query (a trial's status is the learner's business); every
+#: authenticated session may query the others.
+ROBOT_QUERIERS: dict[str, tuple[str, ...]] = {keys.TRIAL_QUERY_LEAF: (LEARNER_USER,)}
 #: Experiment leaves the learner publishes (``preference`` is the operators').
 EXPERIMENT_LEARNER_LEAVES: tuple[str, ...] = (
     keys.EXPERIMENT_STATE_LEAF,
@@ -153,11 +161,16 @@ def access_control(policy: AccessPolicy) -> dict[str, Any]:
     rids = policy.robot_ids
     everything = f"{keys.ZENOH_PREFIX}/**"
     rules = [
-        # Observing: subscriptions, queries, liveliness watches (ingress) and what the router
+        # Observing: subscriptions, liveliness watches, queries (ingress) and what the router
         # delivers to the observer (egress). Publishing is granted per role below.
         _rule("observe-requests", ["ingress"],
-              ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query",
-               "query"], [everything]),
+              ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+              [everything]),
+        _rule("observe-queries", ["ingress"], ["query"], [
+            f"{keys.EXPERIMENTS_PREFIX}/**",
+            *(k for leaf in ROBOT_QUERYABLE_OWNERS if leaf not in ROBOT_QUERIERS
+              for k in _robot_keys(rids, leaf)),
+        ]),
         # Declarations reach other sessions too: a client's publisher sends only while the
         # router has declared it a matching subscriber (write-side filtering), so without
         # these every publisher goes quiet once its interest is answered.
@@ -166,7 +179,8 @@ def access_control(policy: AccessPolicy) -> dict[str, Any]:
               [everything]),
     ]
     policies: list[dict[str, Any]] = [
-        {"id": "observers", "rules": ["observe-requests", "observe-deliveries"],
+        {"id": "observers", "rules": ["observe-requests", "observe-queries",
+                                      "observe-deliveries"],
          "subjects": ["authenticated"]},
     ]
     grants: dict[str, list[str]] = {}
@@ -196,6 +210,10 @@ def access_control(policy: AccessPolicy) -> dict[str, Any]:
             grant(user, _rule(f"{user}-queryables", ["ingress"],
                               ["declare_queryable", "reply"], answers))
             grant(user, _rule(f"{user}-queries", ["egress"], ["query"], answers))
+        asks = [k for leaf, who in ROBOT_QUERIERS.items() if user in who
+                for k in _robot_keys(rids, leaf)]
+        if asks:
+            grant(user, _rule(f"{user}-asks", ["ingress"], ["query"], asks))
 
     for name, experiment_ids in sorted(policy.operators.items()):
         user = operator_user(name)

@@ -23,6 +23,12 @@ Safety:
   the heartbeats or the bridge's liveliness token ``alive/bridge`` disappear
   (:mod:`services.robot_bridge.supervision`), so a dead or hung bridge never leaves the robot
   walking unsupervised;
+* a gait sent while another trial runs is refused with ``running_trial_id`` naming that trial
+  (a restarted learner tells its own earlier trial from a real refusal);
+* ``trial/query`` (a queryable the router lets only the learner ask) answers what became of a
+  trial id: ``running`` (accepted, and whether started), ``finished`` with its summary (the
+  last :data:`MAX_SUMMARIES_KEPT` summaries are kept, oldest dropped first) or ``unknown``, so
+  a restarted learner adopts its trial instead of walking it twice;
 * a malformed message on any key is rejected with a logged reason and an ``errors`` report; no
   handler lets an exception escape. A malformed ``control`` message that asks for ``estop`` is
   still relayed as an emergency stop (fail safe).
@@ -33,6 +39,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -51,6 +58,8 @@ from shared.schemas.bridge import (
     RobotStatus,
     TrialControl,
     TrialOutcome,
+    TrialQuery,
+    TrialQueryReply,
     TrialState,
     TrialStateName,
     TrialSummary,
@@ -72,6 +81,10 @@ if TYPE_CHECKING:
     import zenoh
 
 log = logging.getLogger("gaitpref.bridge")
+
+#: Summaries kept for ``trial/query`` (the oldest dropped first): far more than the trials a
+#: restarted learner may ask about (its last one), bounded whatever runs.
+MAX_SUMMARIES_KEPT = 256
 
 _END_STATES: dict[str, TrialOutcome] = {
     "completed": "completed",
@@ -131,7 +144,8 @@ class Bridge:
         self.robot_clock: RobotClock = "wall"
         self.robot_alive = False
         self.trial: Trial | None = None
-        self.finished: list[TrialSummary] = []
+        #: The last :data:`MAX_SUMMARIES_KEPT` summaries by trial id, oldest first.
+        self.summaries: OrderedDict[str, TrialSummary] = OrderedDict()
         self.rejections = Rejections(robot_id=self.robot_id, source="bridge", log=log)
         self._lock = threading.RLock()
         self._closed = threading.Event()
@@ -169,6 +183,7 @@ class Bridge:
                 history=True,
             )
         )
+        self._entities.append(s.declare_queryable(k[keys.TRIAL_QUERY_LEAF], self._on_trial_query))
         self._entities.append(s.liveliness().declare_token(k[keys.ALIVE_BRIDGE_LEAF]))
         self._watchdog = threading.Thread(target=self._watch, name="bridge-watchdog", daemon=True)
         self._watchdog.start()
@@ -223,13 +238,54 @@ class Bridge:
 
     # ---- helpers ---------------------------------------------------------------------------
     @property
+    def finished(self) -> list[TrialSummary]:
+        """The summaries kept, oldest first."""
+        with self._lock:
+            return list(self.summaries.values())
+
+    @property
     def rejected(self) -> int:
         """Messages the bridge rejected so far."""
         return self.rejections.count
 
-    def _state(self, trial_id: str, state: TrialStateName, reason: str = "") -> None:
-        msg = TrialState(robot_id=self.robot_id, trial_id=trial_id, state=state, reason=reason)
+    def _state(self, trial_id: str, state: TrialStateName, reason: str = "",
+               running_trial_id: str | None = None) -> None:
+        msg = TrialState(robot_id=self.robot_id, trial_id=trial_id, state=state, reason=reason,
+                         running_trial_id=running_trial_id)
         self._pub_state.put(msg.model_dump_json())
+
+    def trial_status(self, trial_id: str) -> TrialQueryReply:
+        """What this bridge knows of ``trial_id`` (the ``trial/query`` answer)."""
+        with self._lock:
+            summary = self.summaries.get(trial_id)
+            trial = self.trial
+            if summary is not None:
+                state: TrialStateName = "aborted" if summary.outcome == "watchdog" else "finished"
+                return TrialQueryReply(robot_id=self.robot_id, trial_id=trial_id,
+                                       status="finished", state=state, summary=summary)
+            if trial is not None and trial.command.trial_id == trial_id and trial.summary is None:
+                return TrialQueryReply(robot_id=self.robot_id, trial_id=trial_id,
+                                       status="running", state=trial.state,
+                                       started=trial.started_at is not None)
+        return TrialQueryReply(robot_id=self.robot_id, trial_id=trial_id, status="unknown")
+
+    def _on_trial_query(self, query: zenoh.Query) -> None:
+        """``trial/query``: reply with :meth:`trial_status` of the queried trial id (a malformed
+        query gets an error reply naming the fix, and an ``errors`` report)."""
+        key = self.key[keys.TRIAL_QUERY_LEAF]
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                ask = parse_json(TrialQuery, raw)
+            except ValueError as exc:
+                reason = clip_reason(f"malformed trial query: {describe_error(exc)} (send a "
+                                     "gaitpref.trial_query with the trial_id as the payload)")
+                self.rejections.reject(key, reason, raw)
+                query.reply_err(reason)
+                return
+            query.reply(key, self.trial_status(ask.trial_id).model_dump_json())
+        except Exception:  # a handler never lets an exception escape
+            log.exception("trial query failed")
 
     # ---- learner side ----------------------------------------------------------------------
     def _on_gait(self, sample: zenoh.Sample) -> None:
@@ -242,7 +298,10 @@ class Bridge:
             refusal = self._refusal(cmd)
             if refusal:
                 self.rejections.reject(key, refusal, payload, cmd.trial_id)
-                self._state(cmd.trial_id, "refused", refusal)
+                running = self.trial
+                busy = (running.command.trial_id
+                        if running is not None and running.state == "running" else None)
+                self._state(cmd.trial_id, "refused", refusal, running_trial_id=busy)
                 return
             self.trial = Trial(command=cmd)
             self.trial.log.metrics = TrialMetrics(cmd, self.params, self.model)
@@ -391,9 +450,18 @@ class Bridge:
             params=self.params, model=self.model,
         )
         trial.summary = summary
-        self.finished.append(summary)
+        self._keep_summary(summary)
         self._pub_summary.put(summary.model_dump_json())
         self._state(trial.command.trial_id, trial.state, reason)
+
+    def _keep_summary(self, summary: TrialSummary) -> None:
+        """Keep ``summary`` for ``trial/query``, dropping the oldest beyond
+        :data:`MAX_SUMMARIES_KEPT`."""
+        with self._lock:
+            self.summaries[summary.trial_id] = summary
+            self.summaries.move_to_end(summary.trial_id)
+            while len(self.summaries) > MAX_SUMMARIES_KEPT:
+                self.summaries.popitem(last=False)
 
     def _abort(self, trial: Trial, reason: str) -> None:
         ctl = TrialControl(trial_id=trial.command.trial_id, command="estop", reason=reason)

@@ -22,6 +22,8 @@ KEY_PAYLOADS: dict[str, str] = {
     keys.ESTOP_LEAF: "gaitpref.trial_control (command estop only)",
     keys.TRIAL_STATE_LEAF: "gaitpref.trial_state",
     keys.TRIAL_SUMMARY_LEAF: "gaitpref.trial_summary",
+    keys.TRIAL_QUERY_LEAF: "gaitpref.trial_query (query payload, learner only) -> "
+                           "gaitpref.trial_query_reply",
     keys.ERRORS_LEAF: "gaitpref.error",
     keys.ROBOT_GAIT_LEAF: "gaitpref.gait_command",
     keys.ROBOT_CONTROL_LEAF: "gaitpref.trial_control",

@@ -397,6 +397,9 @@ class TrialState(BaseModel):
     trial_id: str
     state: TrialStateName
     reason: Reason = ""
+    #: ``refused`` because this other trial is running (the learner tells its own earlier trial,
+    #: which it adopts or waits for, from a real refusal); None otherwise.
+    running_trial_id: str | None = None
 
 
 RobotStateName = Literal["idle", "loaded", "running", "completed", "fell", "stopped", "estopped"]
@@ -485,6 +488,41 @@ class TrialSummary(BaseModel):
     frames_lost: int
 
 
+class TrialQuery(BaseModel):
+    """learner -> bridge (``trial/query`` query payload): what became of trial ``trial_id``?"""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.trial_query"] = "gaitpref.trial_query"
+    schema_version: Literal[1] = 1
+    trial_id: TrialId
+
+
+#: What a bridge knows of a trial: ``running`` (its gait was accepted: loaded or not, started
+#: or not, see ``started``), ``finished`` (ended or aborted: the summary is in the reply) or
+#: ``unknown`` (never received, refused, or older than the summaries the bridge keeps).
+TrialQueryStatus = Literal["running", "finished", "unknown"]
+
+
+class TrialQueryReply(BaseModel):
+    """bridge -> learner (``trial/query`` reply): the trial's status, and its summary once
+    finished. The bridge keeps the last ``MAX_SUMMARIES_KEPT`` summaries (bounded memory)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.trial_query_reply"] = "gaitpref.trial_query_reply"
+    schema_version: Literal[1] = 1
+    robot_id: str
+    trial_id: str
+    status: TrialQueryStatus
+    #: The bridge's state of a known trial (``accepted``, ``running``, ``finished``,
+    #: ``aborted``); None when unknown.
+    state: TrialStateName | None = None
+    #: A running trial was started (``start`` relayed to the robot): it walks, or is about to.
+    started: bool = False
+    summary: TrialSummary | None = None
+
+
 class ErrorReport(BaseModel):
     """bridge or controller -> anyone: a message it rejected or an action it refused."""
 
@@ -510,6 +548,8 @@ JSON_SCHEMAS: tuple[type[BaseModel], ...] = (
     RobotStatus,
     RobotInfo,
     TrialSummary,
+    TrialQuery,
+    TrialQueryReply,
     ErrorReport,
 )
 

@@ -347,6 +347,49 @@ def test_gait_for_another_model_is_refused_with_a_reason(a_star: dict[str, Any])
         assert r.robot is not None and r.robot.trials_run == 0
 
 
+def test_trial_query_answers_running_finished_and_unknown(a_star: dict[str, Any]) -> None:
+    """``trial/query``: what a restarted learner asks about the trial it left (issue 12)."""
+    from services.robot_bridge.bridge import MAX_SUMMARIES_KEPT
+
+    with rig("it-query", real_time_factor=1.0) as r:
+        assert (got := r.client.query_trial("never-sent")) is not None
+        assert got.status == "unknown" and got.summary is None and got.state is None
+        # accepted, not started
+        r.client.send_gait(command_from_released(a_star, trial_id="q-1", n_steps=200))
+        r.client.wait_state("q-1", "accepted")
+        got = r.client.query_trial("q-1")
+        assert got is not None and got.status == "running" and not got.started
+        assert got.state == "accepted"
+        # running: a gait sent meanwhile is refused naming the running trial
+        r.client.control("start", "q-1")
+        r.client.wait_state("q-1", "running")
+        got = r.client.query_trial("q-1")
+        assert got is not None and got.status == "running" and got.started
+        verdict = r.client.run_trial(command_from_released(a_star, trial_id="q-2", n_steps=3))
+        assert isinstance(verdict, TrialState) and verdict.state == "refused"
+        assert verdict.running_trial_id == "q-1" and "q-1" in verdict.reason
+        # finished: the summary comes with the reply, also to a client that never ran it
+        r.client.control("stop", "q-1")
+        summary = r.client.wait_summary("q-1", timeout_s=5)
+        other = RobotClient(r.session, "it-query").start()
+        try:
+            got = other.query_trial("q-1")
+        finally:
+            other.close()
+        assert got is not None and got.status == "finished" and got.summary == summary
+        # a malformed query gets an error reply (no answer), and an error report
+        replies = list(r.session.get(keys.robot_key("it-query", keys.TRIAL_QUERY_LEAF),
+                                     payload=b'{"trial_id": 3}', timeout=3.0))
+        assert replies and all(rep.ok is None for rep in replies)
+        assert "malformed trial query" in replies[0].err.payload.to_string()
+        # bounded: only the last MAX_SUMMARIES_KEPT summaries are kept, the oldest dropped
+        for i in range(MAX_SUMMARIES_KEPT):
+            r.bridge._keep_summary(summary.model_copy(update={"trial_id": f"later-{i}"}))
+        assert len(r.bridge.summaries) == MAX_SUMMARIES_KEPT
+        assert r.bridge.trial_status("q-1").status == "unknown"
+        assert r.bridge.trial_status("later-0").status == "finished"
+
+
 def test_malformed_messages_on_every_key_are_rejected_and_the_bridge_survives(
     a_star: dict[str, Any], caplog: pytest.LogCaptureFixture,
 ) -> None:

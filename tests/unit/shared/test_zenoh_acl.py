@@ -66,6 +66,12 @@ def test_roles_publish_only_their_keys() -> None:
     assert _allowed(acl, "bridge", "ingress", "liveliness_token") == {f"{robot}/alive/bridge"}
     assert _allowed(acl, "robot", "ingress", "declare_queryable") == {f"{robot}/robot/info"}
     assert _allowed(acl, "robot", "egress", "query") == {f"{robot}/robot/info"}
+    # trial/query: answered by the bridge, asked by the learner only
+    assert _allowed(acl, "bridge", "ingress", "declare_queryable") == {f"{robot}/trial/query"}
+    assert _allowed(acl, "bridge", "egress", "query") == {f"{robot}/trial/query"}
+    assert _allowed(acl, "learner", "ingress", "query") == {f"{robot}/trial/query"}
+    for user in ("robot", "bridge", "operator-alice"):
+        assert _allowed(acl, user, "ingress", "query") == set()
     assert _allowed(acl, "learner", "ingress", "declare_queryable") == {
         "gaitpref/experiments/*/state"}
     # Nobody is granted deletes, and everything not granted is denied.
@@ -76,9 +82,11 @@ def test_roles_publish_only_their_keys() -> None:
 def test_every_authenticated_session_may_observe() -> None:
     acl = access_control(AccessPolicy())
     assert {"id": "authenticated"} in acl["subjects"]
-    for message in ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query",
-                    "query"):
+    for message in ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"):
         assert _allowed(acl, "authenticated", "ingress", message) == {"gaitpref/**"}
+    # queries: the experiments and the robot's info, not the learner's trial/query
+    assert _allowed(acl, "authenticated", "ingress", "query") == {
+        "gaitpref/experiments/**", "gaitpref/robots/*/robot/info"}
     for message in ("put", "reply", "liveliness_token", "declare_subscriber",
                     "declare_queryable"):
         assert _allowed(acl, "authenticated", "egress", message) == {"gaitpref/**"}
