@@ -1,4 +1,5 @@
-"""``gaitpref experiment run|show|schemas`` and ``gaitpref prefer``.
+"""``gaitpref experiment run|show|list|status|export|schemas``, ``gaitpref prefer`` and
+``gaitpref operate``.
 
 * ``gaitpref experiment run --id EXP``: the experiment service (learner, solves on the workers,
   trials through the robot bridge, preferences over zenoh, everything stored in Redis; run it
@@ -6,7 +7,14 @@
 * ``gaitpref prefer --experiment EXP --iteration I --winner A|B|none``: the operator's client,
   publishes one preference and waits for the service's acknowledgement;
 * ``gaitpref experiment show --id EXP``: the stored record (iterations, preferences, a*);
-* ``gaitpref experiment schemas``: the key expressions and JSON schemas of the protocol.
+* ``gaitpref experiment list`` / ``status [ID ...]``: every stored experiment in one line
+  (status, iterations told, current iteration and phase, a*), and per experiment its robot,
+  operators and last answer;
+* ``gaitpref experiment export ID --format json|npz``: every action, gait, trial summary,
+  answer and a*, and the posterior (:mod:`services.learner.export`);
+* ``gaitpref experiment schemas``: the key expressions and JSON schemas of the protocol;
+* ``gaitpref operate --experiment EXP``: the operator's full-screen console
+  (:mod:`services.learner.console`).
 
 ``gaitpref demo`` (the whole loop embedded) is a composition root: :mod:`services.local.demo`.
 
@@ -95,18 +103,7 @@ def experiment_show(
     as_json: Annotated[bool, typer.Option("--json", help="the whole record as JSON")] = False,
 ) -> None:
     """Print a stored experiment: each iteration's gaits, trials, preference and a*."""
-    from services.learner.experiment_settings import ExperimentSettings
-    from services.learner.experiment_store import ExperimentStore
-
-    if redis_url is None:  # the settings' Redis, with its password and TLS
-        redis = build_settings(ExperimentSettings).redis
-        redis_url, store = redis.url, ExperimentStore.from_settings(redis)
-    else:
-        store = ExperimentStore.from_url(redis_url)
-    record = store.load(experiment_id)
-    if record is None:
-        raise InputError("--id", f"no experiment {experiment_id!r} in {redis_url}",
-                         "pass the id given to gaitpref experiment run")
+    record = _load_record(experiment_id, redis_url, field="--id")
     if as_json:
         typer.echo(record.model_dump_json(indent=2))
         return
@@ -124,6 +121,170 @@ def experiment_show(
         elif it.told is not None and it.told.automatic:
             pref = "automatic"
         typer.echo(f"  {it.iteration}: {it.phase}; {slots}; {pref}; a* = {it.a_star}")
+
+
+RedisOption = Annotated[
+    str | None,
+    typer.Option("--redis", help="Redis of the records (default: the experiment settings')"),
+]
+
+
+def _open_store(redis_url: str | None) -> tuple[Any, str]:
+    """The experiment store of ``redis_url`` (None: the settings' Redis, with its password
+    and TLS) and where it is, for messages."""
+    from services.learner.experiment_settings import ExperimentSettings
+    from services.learner.experiment_store import ExperimentStore
+
+    if redis_url is None:
+        redis = build_settings(ExperimentSettings).redis
+        return ExperimentStore.from_settings(redis), redis.url
+    return ExperimentStore.from_url(redis_url), redis_url
+
+
+def _load_record(experiment_id: str, redis_url: str | None, *, field: str) -> Any:
+    """The stored record of ``experiment_id``, or :class:`InputError` naming ``field``."""
+    store, where = _open_store(redis_url)
+    record = store.load(experiment_id)
+    if record is None:
+        known = store.ids()
+        hint = f" (stored: {', '.join(known[:10])}{' ...' if len(known) > 10 else ''})" \
+            if known else ""
+        raise InputError(field, f"no experiment {experiment_id!r} in {where}{hint}",
+                         "pass the id given to gaitpref experiment run "
+                         "(gaitpref experiment list shows them)")
+    return record
+
+
+def status_line(record: Any) -> str:
+    """One experiment in one line: status, iterations told, current iteration and phase, what
+    it waits for, ``a*`` (``gaitpref experiment list`` and ``status``)."""
+    cur = record.current
+    its = f"{record.iterations_done}"
+    if record.config.max_iterations is not None:
+        its += f"/{record.config.max_iterations}"
+    where = "no iteration yet"
+    if cur is not None:
+        where = f"iteration {cur.iteration} {cur.phase}"
+        if cur.phase == "awaiting_preference":
+            walked = [t.slot for t in cur.trials if t.walked]
+            where += f" (judge {', '.join(walked)})"
+    a_star = record.a_star_history[-1] if record.a_star_history else None
+    a_txt = "-" if a_star is None else "[" + ", ".join(f"{x:.3g}" for x in a_star) + "]"
+    return (f"{record.experiment_id}: {record.status}, {its} iterations told, {where}, "
+            f"a* {a_txt}")
+
+
+@experiment_app.command("list")
+def experiment_list(
+    redis_url: RedisOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="one JSON object per experiment")
+                       ] = False,
+) -> None:
+    """List the stored experiments, one line each (status, iterations, phase, a*)."""
+    store, where = _open_store(redis_url)
+    ids = store.ids()
+    if not ids and not as_json:
+        typer.echo(f"no experiments in {where}")
+        return
+    out = []
+    for eid in ids:
+        record = store.load(eid)
+        if record is None:  # deleted between the two reads
+            continue
+        if as_json:
+            out.append(_status_json(record))
+        else:
+            typer.echo(status_line(record))
+    if as_json:
+        typer.echo(json.dumps(out, indent=2))
+
+
+def _status_json(record: Any) -> dict[str, Any]:
+    cur = record.current
+    operators = sorted({it.preference.operator for it in record.iterations
+                        if it.preference is not None and it.preference.operator})
+    return {
+        "experiment_id": record.experiment_id, "status": record.status,
+        "iterations_done": record.iterations_done,
+        "max_iterations": record.config.max_iterations,
+        "iteration": None if cur is None else cur.iteration,
+        "phase": None if cur is None else cur.phase,
+        "robot_id": record.config.robot_id, "operators": operators,
+        "a_star": record.a_star_history[-1] if record.a_star_history else None,
+        "updated_at_unix_s": record.updated_at_unix_s,
+    }
+
+
+@experiment_app.command("status")
+def experiment_status(
+    experiment_ids: Annotated[
+        list[str] | None, typer.Argument(help="experiment ids (default: every stored one)")
+    ] = None,
+    redis_url: RedisOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON")] = False,
+) -> None:
+    """The status of each experiment: its line, robot, operators and last answer."""
+    store, _ = _open_store(redis_url)
+    ids = experiment_ids or store.ids()
+    records = [_load_record(eid, redis_url, field="EXPERIMENT_IDS") for eid in ids]
+    if as_json:
+        typer.echo(json.dumps([_status_json(r) for r in records], indent=2))
+        return
+    for record in records:
+        info = _status_json(record)
+        typer.echo(status_line(record))
+        typer.echo(f"  robot {info['robot_id']}; operators "
+                   f"{', '.join(info['operators']) or '-'}")
+        answered = [it for it in record.iterations if it.preference is not None]
+        if answered:
+            last = answered[-1]
+            pref = last.preference
+            what = "no preference" if pref.no_preference else ", ".join(
+                f"{p.winner}>{p.loser}" for p in pref.pairs)
+            typer.echo(f"  last answer: iteration {last.iteration}: {what}"
+                       + (f" by {pref.operator}" if pref.operator else ""))
+
+
+@experiment_app.command("export")
+def experiment_export(
+    experiment_id: Annotated[str, typer.Argument(help="experiment id")],
+    fmt: Annotated[str, typer.Option("--format", help="json or npz")] = "json",
+    out: Annotated[
+        str | None, typer.Option("--out", help="file to write (default: <id>.<format>; - = "
+                                 "stdout, json only)")
+    ] = None,
+    redis_url: RedisOption = None,
+) -> None:
+    """Export every action, gait, trial summary, answer, a* and the posterior of one
+    experiment (schema: shared/schemas/export.py)."""
+    import time
+    from pathlib import Path
+
+    from services.learner.export import EXPORT_FORMATS, build_export, write_export
+
+    if fmt not in EXPORT_FORMATS:
+        raise InputError("--format", f"is {fmt!r}", f"pass one of {', '.join(EXPORT_FORMATS)}")
+    if out == "-" and fmt != "json":
+        raise InputError("--out", "is - (stdout) with --format npz",
+                         "name a file for npz, or use --format json")
+    record = _load_record(experiment_id, redis_url, field="EXPERIMENT_ID")
+    export = build_export(record, now_unix_s=time.time())
+    if out == "-":
+        typer.echo(export.model_dump_json(indent=2))
+        return
+    path = Path(out or f"{experiment_id}.{fmt}")
+    write_export(export, path, fmt=fmt)
+    typer.echo(f"experiment {experiment_id}: {len(export.entries)} entries "
+               f"({', '.join(f'{len(export.of_kind(k))} {k}' for k in _kinds(export))}) "
+               f"written to {path}")
+
+
+def _kinds(export: Any) -> list[str]:
+    seen: list[str] = []
+    for e in export.entries:
+        if e.kind not in seen:
+            seen.append(e.kind)
+    return seen
 
 
 @experiment_app.command("schemas")
@@ -246,10 +407,64 @@ def _wait_for_prompt(client: Any, iteration: int, *, wait_s: float) -> None:
                          "answer the iteration the experiment asks for")
 
 
+def _operator_identity(zs: Any, operator: str) -> str | None:
+    """The operator a session sends as: the one it authenticates as (``operator-<name>``, the
+    key a locked-down router lets it publish on), else ``operator`` (None: the bare key).
+
+    Raises:
+        InputError: ``--operator`` differs from the authenticated one.
+    """
+    from shared.zenoh_acl import OPERATOR_USER_PREFIX
+
+    if zs.username is not None and zs.username.startswith(OPERATOR_USER_PREFIX):
+        as_operator = str(zs.username.removeprefix(OPERATOR_USER_PREFIX))
+        if operator not in ("", as_operator):
+            raise InputError("--operator", f"is {operator!r} but this session authenticates "
+                             f"as {zs.username!r}", f"drop --operator or pass {as_operator!r}")
+        return as_operator
+    return operator or None
+
+
+def operate(
+    experiment: Annotated[str, typer.Option("--experiment", help="experiment id")],
+    robot_id: Annotated[
+        str | None, typer.Option("--robot-id", help="its robot (default: the experiment "
+                                 "settings')")
+    ] = None,
+    operator: Annotated[
+        str, typer.Option("--operator", help="who answers (sends on preference/<operator>)")
+    ] = "",
+    connect: Annotated[
+        list[str] | None,
+        typer.Option("--connect", help="zenoh endpoint (repeat; default: the experiment "
+                     "settings')"),
+    ] = None,
+    screenshot: Annotated[
+        str | None, typer.Option("--screenshot", help="on quitting, save an SVG of the screen "
+                                 "there")
+    ] = None,
+) -> None:
+    """The operator's full-screen console: the experiment's gaits, trials and telemetry; keys
+    a/b/... prefer a gait, = no preference, space emergency stop, ? help, q quit."""
+    from services.learner import console
+    from services.learner.experiment_settings import ExperimentSettings
+    from shared.keys import experiment_key, preference_key
+
+    settings = build_settings(ExperimentSettings, given(zenoh={"connect": connect},
+                                                        robot_id=robot_id))
+    experiment_key(experiment, "state")  # a bad id is a usage error, before any session
+    as_operator = _operator_identity(settings.zenoh, operator)
+    if as_operator is not None:
+        preference_key(experiment, as_operator)
+    console.run(settings=settings.zenoh, experiment_id=experiment,
+                robot_id=settings.robot_id, operator=as_operator, screenshot=screenshot)
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``gaitpref experiment ...`` and ``gaitpref prefer``."""
+    """Add ``gaitpref experiment ...``, ``gaitpref prefer`` and ``gaitpref operate``."""
     app.add_typer(experiment_app, name="experiment")
     app.command("prefer")(prefer)
+    app.command("operate")(operate)
 
 
 def main(argv: list[str] | None = None) -> None:

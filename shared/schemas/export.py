@@ -1,0 +1,134 @@
+"""The export of one experiment (``gaitpref experiment export ID --format json|npz``).
+
+An :class:`ExperimentExport` is the stored :class:`~shared.schemas.experiment.ExperimentRecord`
+laid out for analysis: a time-ordered list of *entries*, each tagged by its ``kind``, and the
+learner's posterior over the executed actions. Kinds today:
+
+* ``trial`` -- one gait of one iteration: its action, solve, certificate verdict and trial
+  summary (walked, steps, velocity, MCOT, tracking error, impact speed);
+* ``preference`` -- an accepted operator answer (pairs or no preference), who and when;
+* ``automatic`` -- an iteration told without an answer (fewer than two gaits walked);
+* ``a_star`` -- the best executed action after an iteration and its posterior mean.
+
+The entry list is a discriminated union on ``kind``: a new kind of feedback (an ordinal label,
+an undo, a coactive suggestion) is one more model added to :data:`ExportEntry`, and both formats
+carry it without other change (the npz writer tabulates every kind by its fields).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.schemas.bridge import TrialSummary
+from shared.schemas.experiment import (
+    Action,
+    ExperimentConfig,
+    PreferencePair,
+    SlotLabel,
+    SlotStatus,
+    ToldFeedback,
+)
+
+EXPORT_SCHEMA_NAME = "gaitpref.experiment_export"
+
+
+class _Entry(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    iteration: int
+    #: When it happened [s since the epoch] (None: the record has no time for it).
+    t_unix_s: float | None = None
+
+
+class TrialEntry(_Entry):
+    """One gait of one iteration: its action, its solve and certificate, its trial."""
+
+    kind: Literal["trial"] = "trial"
+    slot: SlotLabel
+    action: Action
+    gait_id: str | None
+    status: SlotStatus
+    solve_status: str
+    solve_message: str = ""
+    certified: bool | None
+    certificate_failures: list[str] = Field(default_factory=list)
+    mcot_planned: float | None = None
+    presolved: bool = False
+    trial_id: str | None = None
+    not_run_reason: str = ""
+    summary: TrialSummary | None = None
+
+
+class PreferenceEntry(_Entry):
+    """An accepted operator answer."""
+
+    kind: Literal["preference"] = "preference"
+    message_id: str
+    operator: str = ""
+    reason: str = ""
+    no_preference: bool
+    pairs: list[PreferencePair] = Field(default_factory=list)
+    #: The winners' and losers' actions, in the order of ``pairs``.
+    winner_actions: list[Action] = Field(default_factory=list)
+    loser_actions: list[Action] = Field(default_factory=list)
+
+
+class AutomaticEntry(_Entry):
+    """An iteration told without an operator answer (what the learner was told)."""
+
+    kind: Literal["automatic"] = "automatic"
+    told: ToldFeedback
+
+
+class AStarEntry(_Entry):
+    """``a*`` after an iteration."""
+
+    kind: Literal["a_star"] = "a_star"
+    action: Action
+    posterior_mean: float | None = None
+
+
+ExportEntry = Annotated[
+    TrialEntry | PreferenceEntry | AutomaticEntry | AStarEntry, Field(discriminator="kind")
+]
+ENTRY_KINDS: tuple[str, ...] = ("trial", "preference", "automatic", "a_star")
+
+
+class PosteriorExport(BaseModel):
+    """The learner's Laplace posterior over the executed actions (after the last feedback)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    #: ``(n, dim)`` executed actions [raw units, project order].
+    actions: list[list[float]]
+    #: ``(n,)`` posterior mean utility and its standard deviation.
+    mean: list[float]
+    std: list[float]
+    #: Index of ``a*`` in ``actions``.
+    best_index: int
+    #: ``(dim,)`` kernel lengthscales [raw units] and ``sigma_f^2``.
+    lengthscales: list[float]
+    signal_variance: float
+
+
+class ExperimentExport(BaseModel):
+    """Everything of one experiment for analysis (module docstring)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.experiment_export"] = "gaitpref.experiment_export"
+    schema_version: Literal[1] = 1
+    experiment_id: str
+    status: str
+    config: ExperimentConfig
+    iterations_done: int
+    exported_at_unix_s: float
+    entries: list[ExportEntry]
+    #: None before the first feedback.
+    posterior: PosteriorExport | None = None
+
+    def of_kind(self, kind: str) -> list[Any]:
+        """The entries of one ``kind``, in order."""
+        return [e for e in self.entries if e.kind == kind]
