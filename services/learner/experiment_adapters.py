@@ -4,9 +4,10 @@
 :func:`services.optimizer_worker.client.submit_batch`: cached gaits come back at once, the rest
 are solved by the worker pool (tasks sent by name from a light client app). The gait id of a
 solve is its gait-cache key (:func:`services.optimizer_worker.client.gait_cache`), so the record
-names every gait without copying it. Only the optimizer's client API is imported here.
-The robot side needs no adapter: :class:`shared.robot_client.RobotClient`
-is a :class:`services.learner.experiment.TrialRunner`.
+names every gait without copying it. Only the optimizer's client API is imported here. A
+solve that failed only for lack of time is told apart from a genuine failure
+(:func:`shared.schemas.gait.solve_timed_out`). The robot side needs no adapter:
+:class:`shared.robot_client.RobotClient` is a :class:`services.learner.experiment.TrialRunner`.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from services.optimizer_worker.client import (
 from services.optimizer_worker.settings import OptimizerClientSettings
 from shared.action_space import ActionSpace
 from shared.robot_model import AmberParams
+from shared.schemas.gait import TIMED_OUT_ERROR_PREFIX
 
 
 class CeleryBatch:
@@ -33,12 +35,18 @@ class CeleryBatch:
         self.gait_ids = gait_ids
 
     def as_completed(self, *, timeout_s: float) -> Iterator[SolvedGait]:
+        """Each solve as it finishes. A task Celery's hard time limit ended has its error
+        prefixed with :data:`TIMED_OUT_ERROR_PREFIX`, so that :func:`solve_timed_out` tells it
+        (like a result with ``timed_out``) from a genuine failure."""
         for out in self.handle.as_completed(timeout_s=timeout_s):
+            error = out.error
+            if error is not None and out.result is None and out.timed_out:
+                error = TIMED_OUT_ERROR_PREFIX + error
             yield SolvedGait(
                 index=out.index,
                 result=out.result,
                 gait_id=self.gait_ids[out.index] if out.success else None,
-                error=out.error,
+                error=error,
             )
 
     def cancel(self) -> None:

@@ -14,6 +14,13 @@ Celery ``ping`` but a heartbeat key the worker's main process refreshes
 (:func:`shared.keys.worker_heartbeat_key`, :class:`Heartbeat`), read by
 :mod:`services.local.healthcheck`.
 
+A worker killed outright (its whole process group, SIGKILL) never acknowledges its task:
+kombu's Redis transport re-queues it only after the visibility timeout, which must exceed the
+longest solve. Redelivery within the 30 s budget rests on a lease instead (:class:`Lease`,
+issue 12): each worker's main process renews its lease key and records every task it receives
+under the message's delivery tag; every worker re-queues, with kombu's ``restore_by_tag``, the
+unacknowledged messages of an expired lease (timing in :mod:`services.optimizer_worker.settings`).
+
 Only the workers build this app; it registers the task of :mod:`services.optimizer_worker.tasks`
 (which imports neither this module nor the app). Clients publish by name from the light app of
 :func:`services.optimizer_worker.client.make_client_app`.
@@ -23,8 +30,11 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import threading
 import time
+import uuid
+from collections.abc import Callable
 from typing import Any
 
 from celery import Celery, signals
@@ -45,6 +55,22 @@ REMOTE_CONTROL_COMMANDS = frozenset({"revoke"})
 #: ``HEARTBEAT_TTL_S`` after the worker's main process stopped (or hung).
 HEARTBEAT_PERIOD_S = 2.0
 HEARTBEAT_TTL_S = 10.0
+#: Redis (broker database): ``gaitpref.solve.lease:<instance>`` = a live worker's lease (TTL
+#: ``WorkerSettings.lease_ttl_s``); ``gaitpref.solve.held:<delivery tag>`` = the instance that
+#: received that message. Under ``gaitpref.solve`` (the workers' ACL pattern
+#: ``~gaitpref.solve*``, and not ``gaitpref:worker:*``, which counts live workers).
+LEASE_PREFIX = "gaitpref.solve.lease"
+HELD_PREFIX = "gaitpref.solve.held"
+
+
+def lease_key(instance: str) -> str:
+    """Redis key of the lease of the worker instance ``instance``."""
+    return f"{LEASE_PREFIX}:{instance}"
+
+
+def held_key(delivery_tag: str) -> str:
+    """Redis key naming the worker instance that received the message ``delivery_tag``."""
+    return f"{HELD_PREFIX}:{delivery_tag}"
 
 
 def celery_config(settings: WorkerSettings) -> dict[str, Any]:
@@ -153,10 +179,118 @@ class Heartbeat:
             self.client.delete(self.key)
 
 
+class Lease:
+    """A worker instance's lease, its record of the messages it received, and the re-queueing
+    of the unacknowledged messages of expired leases (a thread of the main process).
+
+    Every ``period_s``: renew the lease (TTL ``ttl_s``), then :meth:`reap`. The instance id is
+    the node name, pid and a random suffix: a worker restarted under the same node name (a
+    container) does not revive the lease of its dead predecessor.
+
+    Args:
+        client: a redis-py client of the broker database.
+        node: the Celery node name (``name@host``).
+        unacked_index_key: kombu's index of unacknowledged messages (``unacked_index``).
+        restore: re-queues one unacknowledged message by delivery tag (kombu's
+            ``channel.qos.restore_by_tag``); called from this thread only.
+        held_ttl_s: lifetime of a received-message record (the visibility timeout: past it
+            kombu's own sweep re-queues the message).
+    """
+
+    def __init__(self, client: Any, node: str, *, unacked_index_key: str,
+                 restore: Callable[[str], None], ttl_s: float, period_s: float,
+                 held_ttl_s: float) -> None:
+        self.client = client
+        self.instance = f"{node}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.key = lease_key(self.instance)
+        self.unacked_index_key = unacked_index_key
+        self.restore = restore
+        self.ttl_ms = max(1, int(ttl_s * 1000))
+        self.period_s = period_s
+        self.held_ms = max(1, int(held_ttl_s * 1000))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gaitpref-lease", daemon=True)
+
+    def renew(self) -> None:
+        self.client.set(self.key, f"{time.time():.3f}", px=self.ttl_ms)
+
+    def hold(self, delivery_tag: str) -> None:
+        """Record that this instance received the message ``delivery_tag`` (best effort: an
+        unrecorded message falls back to kombu's visibility timeout)."""
+        try:
+            self.client.set(held_key(delivery_tag), self.instance, px=self.held_ms)
+        except TRANSIENT_REDIS_ERRORS as exc:
+            log.warning("receipt of message %s not recorded: %s", delivery_tag, exc)
+
+    def reap(self) -> list[str]:
+        """Re-queue every unacknowledged message held by another instance whose lease has
+        expired; the delivery tags re-queued."""
+        raw = self.client.zrange(self.unacked_index_key, 0, -1)
+        tags = [t.decode() if isinstance(t, bytes) else str(t) for t in raw]
+        if not tags:
+            return []
+        holders = self.client.mget([held_key(t) for t in tags])
+        held = {
+            t: h.decode() if isinstance(h, bytes) else str(h)
+            for t, h in zip(tags, holders, strict=True)
+            if h is not None
+        }
+        others = sorted({h for h in held.values() if h != self.instance})
+        if not others:
+            return []
+        pipe = self.client.pipeline(transaction=False)
+        for h in others:
+            pipe.exists(lease_key(h))
+        alive = {h for h, ok in zip(others, pipe.execute(), strict=True) if ok}
+        restored = []
+        for tag, holder in held.items():
+            if holder != self.instance and holder not in alive:
+                # (the record stays: the next receiver of the message overwrites it)
+                self.restore(tag)
+                restored.append(tag)
+                log.warning("re-queued message %s: its worker %s lost its lease", tag, holder)
+        return restored
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.renew()
+                self.reap()
+            except TRANSIENT_REDIS_ERRORS as exc:  # the broker is away: retried next period
+                log.warning("lease %s not renewed / reaped: %s", self.key, exc)
+            self._stop.wait(self.period_s)
+
+    def start(self) -> Lease:
+        self.renew()
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=self.period_s + 5)
+        with contextlib.suppress(*TRANSIENT_REDIS_ERRORS):
+            self.client.delete(self.key)
+
+
+def _kombu_restorer(app: Celery) -> tuple[str, Callable[[str], None]]:
+    """kombu's unacked index key and its ``restore_by_tag`` on a connection of ``app`` (its
+    own: the lease thread's), with the app's transport options (the priority steps)."""
+    conn = app.connection_for_write()
+    channel = conn.default_channel
+    qos = channel.qos
+
+    def restore(tag: str) -> None:
+        qos.restore_by_tag(tag)
+
+    return str(channel.unacked_index_key), restore
+
+
 def _connect_worker_signals(app: Celery, settings: WorkerSettings) -> None:
     """In a worker of ``app`` (not in a process that only builds it): restrict remote control
-    at start-up, beat while it consumes, stop beating at shutdown."""
+    at start-up, beat and hold a lease while it consumes, record each message it receives,
+    stop at shutdown."""
     beats: list[Heartbeat] = []
+    leases: list[Lease] = []
 
     def on_init(sender: Any = None, **_: Any) -> None:
         if getattr(sender, "app", None) is app:
@@ -166,12 +300,27 @@ def _connect_worker_signals(app: Celery, settings: WorkerSettings) -> None:
         if getattr(sender, "app", None) is app:
             client = redis_client(settings.redis, settings.resolved_broker_url)
             beats.append(Heartbeat(client, sender.hostname).start())
+            index_key, restore = _kombu_restorer(app)
+            leases.append(Lease(
+                client, sender.hostname, unacked_index_key=index_key, restore=restore,
+                ttl_s=settings.lease_ttl_s, period_s=settings.lease_period_s,
+                held_ttl_s=settings.visibility_timeout_s,
+            ).start())
+
+    def on_received(sender: Any = None, request: Any = None, **_: Any) -> None:
+        if leases and getattr(sender, "app", None) is app and request is not None:
+            tag = getattr(request.message, "delivery_tag", None)
+            if tag is not None:
+                leases[0].hold(str(tag))
 
     def on_shutdown(**_: Any) -> None:
         while beats:
             beats.pop().stop()
+        while leases:
+            leases.pop().stop()
 
     uid = f"gaitpref-{id(app)}"
     signals.worker_init.connect(on_init, weak=False, dispatch_uid=f"{uid}-init")
     signals.worker_ready.connect(on_ready, weak=False, dispatch_uid=f"{uid}-ready")
+    signals.task_received.connect(on_received, weak=False, dispatch_uid=f"{uid}-received")
     signals.worker_shutdown.connect(on_shutdown, weak=False, dispatch_uid=f"{uid}-shutdown")

@@ -377,6 +377,13 @@ def _reason(name: str, check: CertificateCheck) -> str:
     return f"{name}: {value} {check.unit} not {check.relation} {check.threshold:.4g}{why}"[:300]
 
 
+def failed_for_time_only(certificate: GaitCertificate) -> bool:
+    """Whether the certificate failed only on checks that were not run for lack of time (the
+    solve's budget ran out): a time-out, not evidence against the gait."""
+    failed = [c for c in certificate.checks().values() if not c.passed]
+    return bool(failed) and all(_OUT_OF_TIME in (c.detail or "") for c in failed)
+
+
 def drift_failed(certificate: GaitCertificate) -> bool:
     """Whether the certificate failed (also) on the forward-simulation drift."""
     return not all(

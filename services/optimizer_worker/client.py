@@ -210,6 +210,17 @@ class GaitOutcome:
     def cache_hit(self) -> bool:
         return self.result is not None and self.result.cache_hit
 
+    @property
+    def timed_out(self) -> bool:
+        """No gait only for lack of time: the solve's budget ran out (``GaitResult.timed_out``)
+        or Celery's hard time limit ended the task. Not a verdict on the action."""
+        if self.result is not None:
+            return self.result.timed_out
+        return self.error is not None and TIME_LIMIT_ERROR in self.error
+
+
+#: In ``GaitOutcome.error`` of a task Celery's hard time limit ended (its exception type).
+TIME_LIMIT_ERROR = "TimeLimitExceeded"
 
 ProgressCallback = Callable[[GaitOutcome, int, int], None]
 """``callback(outcome, n_done, n_total)``, called once per gait as it completes."""

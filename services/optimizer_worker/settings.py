@@ -7,16 +7,25 @@ keyword arguments.
 Delivery timing (Celery + kombu's Redis transport). A message a worker has taken but not yet
 acknowledged sits in kombu's ``unacked`` hash with its delivery time in ``unacked_index``; every
 worker sweeps that index every ``unacked_restore_interval_s`` and puts back on the queue any
-message older than ``visibility_timeout_s``. A worker killed with SIGKILL never acknowledges, so
-its task is run again by another worker at most ``visibility_timeout_s +
-unacked_restore_interval_s`` (plus one broker poll) after the dead worker took it. The visibility
-timeout must also exceed the longest a live task may run, or a slow solve would be handed to a
-second worker while the first still works on it. Hence the chain, checked below::
+message older than ``visibility_timeout_s``. The visibility timeout must exceed the longest a
+live task may run, or a slow solve would be handed to a second worker while the first still
+works on it; so it cannot also be the failure detector of a 30 s recovery budget once solves
+may take longer under load (issue 12: 47.9 s with a busy survivor).
 
-    IPOPT max_wall_time (solve_time_limit_s) < Celery time_limit (task_time_limit_s)
-        < visibility_timeout_s <= 30 s recovery budget
+Failure detection is therefore a lease, not a task age (``celery_app.Heartbeat``): every
+worker's main process holds a lease key (TTL ``lease_ttl_s``, renewed every
+``lease_period_s``) and, when it receives a task, records under the message's delivery tag that
+the lease holds it. Every ``lease_period_s`` each worker re-queues (kombu's own
+``restore_by_tag``) any unacknowledged message held by a lease that has expired: a worker killed
+outright has its task running again elsewhere ``lease_ttl_s + lease_period_s`` (plus one broker
+poll) after its death, however long solves may run. kombu's visibility timeout stays as the
+backstop (a message taken but not yet recorded when its worker died). The chain, checked
+below::
 
-A deployment that allows longer solves raises all three and accepts a slower recovery.
+    solve budget (solve_time_limit_s, CPU seconds; wall <= max_slowdown x it)
+        < Celery time_limit (max_slowdown x (solve_time_limit_s + 14 s))
+        < visibility_timeout_s (backstop)
+    lease_ttl_s + 2 x lease_period_s <= recovery_budget_s (30 s)
 """
 
 from __future__ import annotations
@@ -164,16 +173,30 @@ class WorkerSettings(OptimizerClientSettings, BaseSettings):
 
     #: Worker processes per ``gaitpref worker`` (one solve each at a time).
     concurrency: Annotated[int, Field(ge=1)] = Field(default_factory=_default_concurrency)
-    #: Hard limit of one solve: passed to IPOPT as ``max_wall_time`` (a Python-level soft limit
-    #: cannot interrupt IPOPT's C code), so a stuck solve ends as a failed result.
+    #: Budget of one solve, in seconds of an unloaded core: the solving process's CPU time
+    #: (IPOPT's ``max_cpu_time`` and the solver's iteration callback; a Python-level soft limit
+    #: cannot interrupt IPOPT's C code), so a stuck solve ends as a failed result
+    #: (``timed_out``). Its wall time is bounded by ``max_slowdown`` times it.
     solve_time_limit_s: Annotated[float, Field(gt=0)] = 12.0
+    #: Largest slowdown (wall / CPU time: a worker given a share ``1/s`` of its core) at which
+    #: a solve still gets its whole budget: the wall-time bound of a solve, its certificate's
+    #: grace and Celery's hard limit are this many times their unloaded values. 1: a fixed
+    #: wall-time cap (before issue 12). 3: 3 experiments on 2 workers of a loaded 2-core machine
+    #: ran solves at 1.3-2.6 x (benchmarks/deadline_bench.py).
+    max_slowdown: Annotated[float, Field(ge=1, le=10)] = 3.0
     #: Celery's hard ``time_limit`` of a task (the process is killed past it); ``None`` =
-    #: ``solve_time_limit_s`` + 14 s.
+    #: ``max_slowdown`` x (``solve_time_limit_s`` + 14 s).
     task_time_limit_s: Annotated[float, Field(gt=0)] | None = None
-    #: kombu Redis ``visibility_timeout``: an unacknowledged task older than this is re-queued.
-    visibility_timeout_s: Annotated[float, Field(gt=0)] = 28.0
+    #: kombu Redis ``visibility_timeout``: an unacknowledged task older than this is re-queued
+    #: (the backstop of the lease below: it must exceed the task time limit).
+    visibility_timeout_s: Annotated[float, Field(gt=0)] = 120.0
     #: kombu Redis ``unacked_restore_interval`` (with the throttle at 1): sweep period.
     unacked_restore_interval_s: Annotated[float, Field(gt=0)] = 1.0
+    #: Lifetime of a worker's lease [s]: its unacknowledged tasks are re-queued by the others
+    #: once it has not renewed the lease for this long (the main process renews it every
+    #: ``lease_period_s``; a busy pool process does not delay it).
+    lease_ttl_s: Annotated[float, Field(gt=0)] = 10.0
+    lease_period_s: Annotated[float, Field(gt=0)] = 2.0
     #: Budget for a killed worker's task to run again elsewhere (checked against the above).
     recovery_budget_s: Annotated[float, Field(gt=0)] = 30.0
     #: Results kept in the result backend [s].
@@ -225,12 +248,16 @@ class WorkerSettings(OptimizerClientSettings, BaseSettings):
                 f"visibility_timeout_s ({self.visibility_timeout_s:g}) must exceed the task time "
                 f"limit ({task_limit:g} s), or a live solve is re-delivered to a second worker"
             )
-        recovery = self.visibility_timeout_s + 2 * self.unacked_restore_interval_s
+        if self.lease_period_s * 2 >= self.lease_ttl_s:
+            raise ValueError(
+                f"lease_period_s ({self.lease_period_s:g}) must be under half of lease_ttl_s "
+                f"({self.lease_ttl_s:g}): a live worker's lease would lapse between renewals"
+            )
+        recovery = self.lease_ttl_s + 2 * self.lease_period_s
         if recovery > self.recovery_budget_s:
             raise ValueError(
-                f"visibility_timeout_s + 2 x unacked_restore_interval_s = {recovery:g} s exceeds "
-                f"recovery_budget_s ({self.recovery_budget_s:g}); lower the time limits or raise "
-                "the budget"
+                f"lease_ttl_s + 2 x lease_period_s = {recovery:g} s exceeds recovery_budget_s "
+                f"({self.recovery_budget_s:g}); shorten the lease or raise the budget"
             )
         return self
 
@@ -240,7 +267,12 @@ class WorkerSettings(OptimizerClientSettings, BaseSettings):
         """Celery's hard time limit of one task [s]."""
         if self.task_time_limit_s is not None:
             return self.task_time_limit_s
-        return self.solve_time_limit_s + _TASK_OVERHEAD_S
+        return self.max_slowdown * (self.solve_time_limit_s + _TASK_OVERHEAD_S)
+
+    @property
+    def solve_wall_bound_s(self) -> float:
+        """The longest wall time of one solve [s]: ``max_slowdown`` x its budget."""
+        return self.max_slowdown * self.solve_time_limit_s
 
     @classmethod
     def settings_customise_sources(

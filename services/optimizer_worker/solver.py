@@ -27,6 +27,16 @@ more iterations than cold; ``benchmarks/solver_tail_bench.py`` compares the poli
 passed. The result's ``iterations`` and ``wall_time_s`` are the totals over all attempts and its
 message says which attempts ran.
 
+Budget under load (``GaitSolver(max_slowdown=k)``, issue 12): the budget ``max_wall_time_s``
+is then counted in CPU seconds of the solving process (``time.process_time``: one thread,
+``OMP_NUM_THREADS=1``), i.e. in wall seconds of an unloaded core, and the wall clock is only a
+bound, ``k`` times the budget. A worker that shares its core with others gets a share ``1/s``
+of it; its wall time stretches by ``s`` while the work it does, and its CPU time, do not, so
+the same gait converges within the same budget at any load up to ``k`` (its measured
+slowdown is ``wall / CPU`` time, continuously, with no calibration). A solve stopped by either
+bound is ``timed_out`` (status ``Maximum_CpuTime_Exceeded`` or ``Maximum_WallTime_Exceeded``):
+not a verdict on the action. ``k = 1`` (the default) is the fixed wall-time cap.
+
 IPOPT settings measured on this problem (see ``benchmarks/solve_bench.py``): the objective is
 scaled by 10 (the MCOT is ~0.06 while the constraints are O(1..100); unscaled, the monotone
 barrier update drives mu to 1e-6 within ~20 iterations and the iterates crawl); MUMPS with
@@ -88,6 +98,7 @@ from shared.errors import InputError
 from shared.physical_rules import RULES
 from shared.robot_model import AmberParams
 from shared.schemas.gait import (
+    TIMEOUT_STATUSES,
     UNCERTIFIED_STATUS,
     EssentialValues,
     GaitRequest,
@@ -112,7 +123,9 @@ WARM_MAX_ITER = 150
 #: Mesh of the coarse solve a cold solve starts from (see ``GaitSolver._cold_solve``).
 COARSE_NODES = 10
 #: The certificate starts no simulation later than this past the solve's deadline
-#: (``max_wall_time_s``): the workers' Celery hard limit is the solve limit + 14 s [s].
+#: (``max_wall_time_s``), in seconds of an unloaded core: scaled by the slowdown the solve
+#: measured (at most ``max_slowdown``), like the budget; the workers' Celery hard limit is
+#: ``max_slowdown`` x (the solve limit + 14 s) [s].
 CERTIFY_GRACE_S = 6.0
 #: ``SolverOptions.mu_design = None`` means this fraction of the model's ``mu``.
 DEFAULT_MU_DESIGN_FRACTION = RULES.mu_design_fraction
@@ -146,8 +159,13 @@ class _IterationForwarder(ca.Callback):
         self._sizes = {"x": nx, "f": 1, "g": ng, "lam_x": nx, "lam_g": ng, "lam_p": n_p}
         self.target: ProgressCallback | None = None
         self.iteration = 0
-        #: ``time.perf_counter()`` after which IPOPT is asked to stop (the whole solve's budget).
+        #: ``clock()`` after which IPOPT is asked to stop (the whole solve's wall bound).
         self.deadline: float | None = None
+        #: ``cpu_clock()`` after which IPOPT is asked to stop (the solve's CPU budget; None:
+        #: the wall bound alone).
+        self.cpu_deadline: float | None = None
+        self.clock: Callable[[], float] = time.perf_counter
+        self.cpu_clock: Callable[[], float] = time.process_time
         #: The solve's cooperative cancellation hook (None: none); True asks IPOPT to stop.
         self.should_stop: StopCheck | None = None
         #: The last stop was asked by ``should_stop`` (not by the deadline).
@@ -175,10 +193,18 @@ class _IterationForwarder(ca.Callback):
             self.target(self.iteration, float(arg[1]))
         self.iteration += 1
         # A non-zero return asks IPOPT to stop (status User_Requested_Stop).
-        stop = self.deadline is not None and time.perf_counter() > self.deadline
+        stop = self.expired() is not None
         if not stop and self.should_stop is not None and self.should_stop():
             self.stop_requested = stop = True
         return [int(stop)]
+
+    def expired(self) -> str | None:
+        """The IPOPT status of a spent budget (the CPU budget first), or None: time left."""
+        if self.cpu_deadline is not None and self.cpu_clock() > self.cpu_deadline:
+            return "Maximum_CpuTime_Exceeded"
+        if self.deadline is not None and self.clock() > self.deadline:
+            return "Maximum_WallTime_Exceeded"
+        return None
 
 
 @dataclass(frozen=True)
@@ -208,6 +234,10 @@ class GaitSolver:
             fine mesh from the seed directly); unused when ``options.n_nodes`` is not larger.
         seed_library: solved gaits across the grid that :meth:`choose_start` may start from
             (:mod:`services.optimizer_worker.seeds`); it must solve this NLP.
+        max_slowdown: ``k >= 1``: ``options.max_wall_time_s`` is a CPU-time budget and the
+            wall time is bounded by ``k`` times it (see the module docstring); 1: a wall-time
+            cap.
+        clock, cpu_clock: the wall and CPU clocks of the budget [s] (injectable for tests).
 
     Raises:
         InputError: ``options.mu_design`` is above the model's friction coefficient, or the
@@ -224,8 +254,19 @@ class GaitSolver:
         smooth_abs_w: float = col.SMOOTH_ABS_W,
         coarse_nodes: int | None = COARSE_NODES,
         seed_library: SeedLibrary | None = None,
+        max_slowdown: float = 1.0,
+        clock: Callable[[], float] = time.perf_counter,
+        cpu_clock: Callable[[], float] = time.process_time,
     ) -> None:
         t0 = time.perf_counter()
+        if not max_slowdown >= 1.0:
+            raise InputError(
+                "max_slowdown", f"is {max_slowdown!r}, below 1",
+                "pass 1 for a wall-time cap, or the largest slowdown a solve may run at",
+            )
+        self.max_slowdown = float(max_slowdown)
+        self._clock = clock
+        self._cpu_clock = cpu_clock
         self.params = params if params is not None else AmberParams()
         self.options = options if options is not None else SolverOptions()
         if seed_library is not None and not seed_library.matches(
@@ -265,6 +306,8 @@ class GaitSolver:
         self._lbx[nlp.layout.T], self._ubx[nlp.layout.T] = o.step_time_bounds_s
         self._g = ca.Function("g", [nlp.x, nlp.p], [nlp.g])
         self._forwarder = _IterationForwarder(nlp.layout.n_x, int(nlp.g.numel()), col.N_PARAM)
+        self._forwarder.clock = clock
+        self._forwarder.cpu_clock = cpu_clock
         problem = {"x": nlp.x, "p": nlp.p, "f": nlp.f, "g": nlp.g}
         base: dict[str, Any] = {
             "print_time": False,
@@ -274,7 +317,9 @@ class GaitSolver:
             "ipopt.tol": o.tol,
             "ipopt.constr_viol_tol": o.constr_viol_tol,
             "ipopt.max_iter": o.max_iter,
-            "ipopt.max_wall_time": o.max_wall_time_s,
+            # IPOPT's own limits per run (the iteration callback bounds all runs together)
+            "ipopt.max_wall_time": o.max_wall_time_s * self.max_slowdown,
+            **({"ipopt.max_cpu_time": o.max_wall_time_s} if self.max_slowdown > 1.0 else {}),
             "ipopt.obj_scaling_factor": OBJECTIVE_SCALING,
             "ipopt.linear_solver": "mumps",
             "ipopt.mumps_pivot_order": 0,
@@ -298,6 +343,9 @@ class GaitSolver:
                 action_space=self.action_space,
                 smooth_abs_w=smooth_abs_w,
                 coarse_nodes=None,
+                max_slowdown=max_slowdown,
+                clock=clock,
+                cpu_clock=cpu_clock,
             )
         self._warm = ca.nlpsol("gait_warm", "ipopt", problem, warm)
         self._smooth_abs_w = smooth_abs_w
@@ -329,6 +377,9 @@ class GaitSolver:
                 action_space=self.action_space,
                 smooth_abs_w=self._smooth_abs_w,
                 coarse_nodes=None,
+                max_slowdown=self.max_slowdown,
+                clock=self._clock,
+                cpu_clock=self._cpu_clock,
             )
             # its cold start: this solver's coarse start, or this mesh itself when it is the
             # coarse one (n_nodes <= coarse_nodes)
@@ -336,6 +387,7 @@ class GaitSolver:
             # built during a solve: that solve's deadline and stop hook (solve() sets them again
             # for the next)
             fine._forwarder.deadline = self._forwarder.deadline
+            fine._forwarder.cpu_deadline = self._forwarder.cpu_deadline
             fine._forwarder.should_stop = self._forwarder.should_stop
             self._fine = fine
         return self._fine
@@ -425,11 +477,15 @@ class GaitSolver:
         a = self.action_space.check(action)
         p = self.parameters(a)
         mesh = self.mesh_for(self.predicted_step_time_s(a))  # (may build the fine mesh)
-        deadline = time.perf_counter() + self.options.max_wall_time_s
+        budget_s = self.options.max_wall_time_s
+        started = (self._clock(), self._cpu_clock())
+        deadline = started[0] + budget_s * self.max_slowdown
+        cpu_deadline = started[1] + budget_s if self.max_slowdown > 1.0 else None
         for s in (self, self._coarse, self._fine):
             if s is not None:
                 s._forwarder.iteration = 0
                 s._forwarder.deadline = deadline
+                s._forwarder.cpu_deadline = cpu_deadline
                 s._forwarder.should_stop = should_stop
                 s._forwarder.stop_requested = False
         if warm_start is not None:
@@ -437,7 +493,7 @@ class GaitSolver:
             sol = mesh._run(np.asarray(fitted.x, dtype=float), p, fitted, progress)
             if (
                 sol.status not in ("Solve_Succeeded", CANCELLED_STATUS)
-                and time.perf_counter() < deadline
+                and self._forwarder.expired() is None
             ):
                 # A far or poor warm start: retry once cold.
                 retry = mesh._cold_solve(a, p, progress)
@@ -452,7 +508,7 @@ class GaitSolver:
             sol.status == "Solve_Succeeded"
             and mesh is self
             and self._fine_options is not None
-            and time.perf_counter() < deadline
+            and self._forwarder.expired() is None
             and self.mesh_for(float(sol.x[self.nlp.layout.T])) is not self
         ):
             # the step came out slower than predicted: too coarse a mesh for it
@@ -470,7 +526,7 @@ class GaitSolver:
                 "message": f"{_MESSAGES[CANCELLED_STATUS]}, before the certificate",
             })
         if result.success and self.options.certify:
-            return self._certified(result, a, p, sol, mesh, deadline, progress)
+            return self._certified(result, a, p, sol, mesh, started, progress)
         if result.success and self.options.poincare_stability:
             stability = gait_stability(result, self.params, epsilon=self.options.epsilon)
             result = result.model_copy(update={"stability": stability})
@@ -495,18 +551,23 @@ class GaitSolver:
         p: np.ndarray,
         sol: _Solution,
         mesh: GaitSolver,
-        deadline: float,
+        started: tuple[float, float],
         progress: ProgressCallback | None,
     ) -> GaitResult:
         """``result`` with its certificate (and the stability it computed); a gait that fails
         a check is ``success=False``, status ``Uncertified``, after one re-solve on the fine
-        mesh when the failure is the forward-simulation drift (a mesh too coarse for it)."""
-        from services.optimizer_worker.certify import certify_gait, drift_failed
+        mesh when the failure is the forward-simulation drift (a mesh too coarse for it).
+        ``started``: the solve's ``(clock(), cpu_clock())`` at its start."""
+        from services.optimizer_worker.certify import (
+            certify_gait,
+            drift_failed,
+            failed_for_time_only,
+        )
 
         def certified(r: GaitResult) -> GaitResult:
             cert, stability = certify_gait(
                 r, self.params, options=self.options, mu_design=self.mu_design,
-                deadline=deadline + CERTIFY_GRACE_S,
+                deadline=time.perf_counter() + self._certify_time_left(started),
             )
             return r.model_copy(update={"certificate": cert, "stability": stability})
 
@@ -518,7 +579,7 @@ class GaitSolver:
             and drift_failed(cert)
             and mesh is self
             and self._fine_options is not None
-            and time.perf_counter() < deadline
+            and self._forwarder.expired() is None
         ):
             refined, fine = self._refine(
                 sol, p, progress, f"drifted in forward simulation on {self.options.n_nodes} nodes"
@@ -535,7 +596,17 @@ class GaitSolver:
             "success": False,
             "status": UNCERTIFIED_STATUS,
             "message": f"uncertified: {'; '.join(cert.failures)} ({result.message})",
+            "timed_out": failed_for_time_only(cert),
         })
+
+    def _certify_time_left(self, started: tuple[float, float]) -> float:
+        """Seconds of the wall clock the certificate may still start simulations in: the
+        budget plus :data:`CERTIFY_GRACE_S`, stretched by the slowdown measured since
+        ``started`` (``wall / CPU``, within ``[1, max_slowdown]``)."""
+        wall = self._clock() - started[0]
+        cpu = self._cpu_clock() - started[1]
+        slowdown = min(self.max_slowdown, max(1.0, wall / cpu if cpu > 0 else 1.0))
+        return (self.options.max_wall_time_s + CERTIFY_GRACE_S) * slowdown - wall
 
     def _fit_warm_start(self, warm_start: WarmStart, mesh: GaitSolver) -> WarmStart:
         """``warm_start`` for ``mesh``: as given when it fits, else resampled from the other
@@ -566,10 +637,7 @@ class GaitSolver:
             x0 = col.resample(self._coarse.nlp, coarse.x, self.nlp)
             fine = self._run(x0, p, None, progress)
             return _chain(coarse, fine, f"started from a {n_coarse}-node solve")
-        if coarse.status == CANCELLED_STATUS or (
-            self._forwarder.deadline is not None
-            and time.perf_counter() > self._forwarder.deadline
-        ):
+        if coarse.status == CANCELLED_STATUS or self._forwarder.expired() is not None:
             # out of time or cancelled: report the coarse iterate on this mesh (not a
             # converged solution)
             return _Solution(
@@ -615,10 +683,10 @@ class GaitSolver:
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
         if status == "User_Requested_Stop":
-            # the callback stops a solve past its wall-time deadline or on its should_stop
+            # the callback stops a solve past its budget or on its should_stop
             status = (
                 CANCELLED_STATUS if self._forwarder.stop_requested
-                else "Maximum_WallTime_Exceeded"
+                else self._forwarder.expired() or "Maximum_WallTime_Exceeded"
             )
         return _Solution(
             x=np.asarray(out["x"]).ravel(),
@@ -681,6 +749,7 @@ class GaitSolver:
             action=action.tolist(),
             success=bool(success and finite),
             status=sol.status,
+            timed_out=sol.status in TIMEOUT_STATUSES,
             message=message,
             iterations=sol.iterations,
             wall_time_s=sol.wall_time_s,
@@ -727,6 +796,9 @@ _MESSAGES = {
     "Solved_To_Acceptable_Level": "stopped at IPOPT's acceptable level (not optimal)",
     "Maximum_Iterations_Exceeded": "iteration limit reached before convergence",
     "Maximum_WallTime_Exceeded": "the solve's wall-time budget (max_wall_time_s) ran out",
+    "Maximum_CpuTime_Exceeded": (
+        "the solve's CPU-time budget (max_wall_time_s of an unloaded core) ran out"
+    ),
     "Infeasible_Problem_Detected": "the constraints appear locally infeasible for this action",
     "Restoration_Failed": "IPOPT's feasibility restoration failed",
     CANCELLED_STATUS: "stopped on request (should_stop): nobody waits for this gait any more",

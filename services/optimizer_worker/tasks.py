@@ -2,14 +2,16 @@
 
 It validates the request (an invalid payload fails once, with an error naming the field), looks
 the gait up in the cache, solves it at most once across all workers (single flight), warm-starts
-from the nearest cached neighbour, caps IPOPT's wall time at the hard limit, stores the result
-and returns it as a JSON dict (:class:`shared.schemas.gait.GaitResult`). A solve whose task was
-cancelled (its cooperative cancel flag, :func:`shared.keys.solve_cancel_key`) while no other
-task wants its gait (:func:`shared.keys.solve_wanted_key`) stops between IPOPT iterations
-(:class:`CancelProbe`, Redis read at most every :data:`CANCEL_POLL_S`): nothing is cached,
-and the task ends REVOKED, like a task revoked before it started. Only transient Redis
-errors are retried: first inside redis-py (the cache's client has redis-py's ``Retry``), then by
-Celery (``autoretry_for`` with exponential ``retry_backoff``).
+from the nearest cached neighbour, caps the solve's budget at the solve limit (CPU seconds; its
+wall time bounded by ``max_slowdown`` times it, see :mod:`services.optimizer_worker.solver`),
+stores the result and returns it as a JSON dict (:class:`shared.schemas.gait.GaitResult`). A
+solve whose task was cancelled (its cooperative cancel flag,
+:func:`shared.keys.solve_cancel_key`) while no other task wants its gait
+(:func:`shared.keys.solve_wanted_key`) stops between IPOPT iterations (:class:`CancelProbe`,
+Redis read at most every :data:`CANCEL_POLL_S`): nothing is cached, and the task ends REVOKED,
+like a task revoked before it started. Only transient Redis errors are retried: first inside
+redis-py (the cache's client has redis-py's ``Retry``), then by Celery (``autoretry_for`` with
+exponential ``retry_backoff``).
 
 The default NLP (``WorkerSettings.solver_options``) is built once per worker, in its main
 process before the pool forks (``celeryd_after_setup``, :func:`prebuild`); every pool process
@@ -180,7 +182,8 @@ class ProcessState:
 
 def build_solver(settings: WorkerSettings, params: AmberParams,
                  options: SolverOptions) -> GaitSolver:
-    """Build the NLP of ``options`` (IPOPT's wall time capped at the solve limit, the seed
+    """Build the NLP of ``options`` (its budget capped at the solve limit, counted in CPU
+    seconds with the wall time bounded by ``settings.max_slowdown`` times it; the seed
     library of its options if enabled); logs ``built NLP <options hash> in <s> s``."""
     from services.optimizer_worker.seeds import library_for
     from services.optimizer_worker.solver import GaitSolver
@@ -190,7 +193,8 @@ def build_solver(settings: WorkerSettings, params: AmberParams,
     )
     library = library_for(params.model_id, capped) if settings.seed_library else None
     t0 = time.perf_counter()
-    solver = GaitSolver(params, options=capped, seed_library=library)
+    solver = GaitSolver(params, options=capped, seed_library=library,
+                        max_slowdown=settings.max_slowdown)
     log.info("built NLP %s in %.2f s (pid %d)", options.options_hash(),
              time.perf_counter() - t0, os.getpid())
     return solver
@@ -336,7 +340,7 @@ def run_solve(task: Task, payload: Any, settings: WorkerSettings) -> dict[str, A
             lock_ttl_s=task_limit,
             # Wait for a concurrent solve only as long as our own time limit leaves room to
             # solve afterwards; then re-queue instead.
-            deadline_s=started + max(0.5, task_limit - settings.solve_time_limit_s - 1.0),
+            deadline_s=started + max(0.5, task_limit - settings.solve_wall_bound_s - 1.0),
             warm_start_id=warm_start_id,
         )
     except LockBusyError as exc:

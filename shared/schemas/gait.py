@@ -25,6 +25,13 @@ from shared.physical_rules import RULES
 SCHEMA_VERSION = 1
 #: ``GaitResult.status`` of a converged solve that failed its certificate (``success=False``).
 UNCERTIFIED_STATUS = "Uncertified"
+#: ``GaitResult.status`` of a solve stopped by its time budget (IPOPT's own names; the solver
+#: reports a stop of its iteration callback past the budget as the first). Such a result has
+#: ``timed_out=True``: it says nothing about the action, only about the worker's time.
+TIMEOUT_STATUSES = frozenset({"Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded"})
+#: Start of the error of a solve that gave no result for lack of time (Celery's hard time
+#: limit, a batch timeout): see :func:`solve_timed_out`.
+TIMED_OUT_ERROR_PREFIX = "timed out: "
 
 Vector5 = Annotated[list[float], Field(min_length=5, max_length=5)]
 Vector14 = Annotated[list[float], Field(min_length=14, max_length=14)]
@@ -332,3 +339,16 @@ class GaitResult(BezierGaitFields):
     #: Cache id of the gait this solve was warm-started from (None = cold).
     warm_start_id: str | None = None
     request_id: str | None = None
+    #: The solve failed only because its time budget ran out (IPOPT stopped at
+    #: :data:`TIMEOUT_STATUSES`, or the certificate's checks were not run for lack of time):
+    #: not a data point against the action; a learner leaves it out and may ask again.
+    timed_out: bool = False
+
+
+def solve_timed_out(result: GaitResult | None, error: str | None = None) -> bool:
+    """Whether a solve failed only for lack of time: its ``result.timed_out``, or no result and
+    an ``error`` starting with :data:`TIMED_OUT_ERROR_PREFIX`. Such a gait is no data point
+    against its action (a learner leaves it out of ``failed``)."""
+    if result is not None:
+        return result.timed_out and not result.success
+    return error is not None and error.startswith(TIMED_OUT_ERROR_PREFIX)

@@ -19,19 +19,35 @@ from shared.redis_client import TRANSIENT_REDIS_ERRORS, RedisSettings
 
 def test_defaults_keep_the_timing_chain() -> None:
     s = WorkerSettings()
-    assert s.solve_time_limit_s < s.effective_task_time_limit_s < s.visibility_timeout_s
-    # A SIGKILLed worker's task is restored within one visibility timeout plus a sweep.
-    assert s.visibility_timeout_s + 2 * s.unacked_restore_interval_s <= 30.0
+    assert s.solve_time_limit_s < s.solve_wall_bound_s < s.effective_task_time_limit_s
+    assert s.effective_task_time_limit_s < s.visibility_timeout_s
+    # Under load a solve keeps its whole budget up to max_slowdown: Celery's hard limit too.
+    assert s.effective_task_time_limit_s == pytest.approx(s.max_slowdown * (12.0 + 14.0))
+    # A SIGKILLed worker's task is re-queued once its lease expired, at the next sweep.
+    assert s.lease_ttl_s + 2 * s.lease_period_s <= 30.0
+    assert s.lease_period_s * 2 < s.lease_ttl_s
     assert s.concurrency >= 1
 
 
 def test_visibility_timeout_must_exceed_the_task_limit() -> None:
     with pytest.raises(ValidationError, match="visibility_timeout_s"):
         WorkerSettings(solve_time_limit_s=20.0, visibility_timeout_s=25.0)
-    with pytest.raises(ValidationError, match="recovery_budget_s"):
-        WorkerSettings(solve_time_limit_s=30.0, visibility_timeout_s=60.0)
-    s = WorkerSettings(solve_time_limit_s=30.0, visibility_timeout_s=60.0, recovery_budget_s=70.0)
+    with pytest.raises(ValidationError, match="visibility_timeout_s"):  # 3 x (20 + 14) = 102
+        WorkerSettings(solve_time_limit_s=20.0, visibility_timeout_s=100.0)
+    s = WorkerSettings(solve_time_limit_s=30.0, max_slowdown=1.0, visibility_timeout_s=60.0)
     assert s.effective_task_time_limit_s == pytest.approx(44.0)
+    assert s.solve_wall_bound_s == pytest.approx(30.0)
+
+
+def test_the_lease_must_fit_the_recovery_budget() -> None:
+    with pytest.raises(ValidationError, match="recovery_budget_s"):
+        WorkerSettings(lease_ttl_s=28.0, lease_period_s=2.0)
+    with pytest.raises(ValidationError, match="lease_period_s"):
+        WorkerSettings(lease_ttl_s=4.0, lease_period_s=2.0)
+    with pytest.raises(ValidationError, match="max_slowdown"):
+        WorkerSettings(max_slowdown=0.5)
+    s = WorkerSettings(lease_ttl_s=28.0, lease_period_s=2.0, recovery_budget_s=40.0)
+    assert s.lease_ttl_s == 28.0
 
 
 def test_environment_prefix(monkeypatch: pytest.MonkeyPatch) -> None:
