@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import pytest
 
@@ -76,3 +77,64 @@ def test_experiment_show_prints_the_stored_record(
     assert json.loads(capsys.readouterr().out)["learner_state"] == learner.state_dict()
     assert main(["experiment", "show", "--id", "nope", "--redis", redis_server]) == 2
     assert "--id:" in capsys.readouterr().err
+
+
+def _store_two(redis_server: str) -> None:
+    import redis
+
+    from services.learner.experiment_store import ExperimentStore
+    from tests.unit.learner.test_export import make_record
+
+    store = ExperimentStore(redis.Redis.from_url(redis_server))
+    for eid in ("cli-list-a", "cli-list-b"):
+        store.delete(eid)
+        store.save(make_record().model_copy(update={"experiment_id": eid}))
+
+
+def test_experiment_list_and_status_show_each_experiment(
+    redis_server: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _store_two(redis_server)
+    assert main(["experiment", "list", "--redis", redis_server]) == ExitStatus.OK
+    out = capsys.readouterr().out
+    for eid in ("cli-list-a", "cli-list-b"):
+        assert f"{eid}: finished, 2/2 iterations told, iteration 1 told, a* [" in out
+    assert main(["experiment", "status", "cli-list-b", "--redis", redis_server]) == 0
+    out = capsys.readouterr().out
+    assert "cli-list-b: finished" in out and "cli-list-a" not in out
+    assert "operators alice" in out and "last answer: iteration 0: B>A by alice" in out
+    assert main(["experiment", "status", "--redis", redis_server, "--json"]) == 0
+    got = {s["experiment_id"]: s for s in json.loads(capsys.readouterr().out)}
+    assert {"cli-list-a", "cli-list-b"} <= set(got)
+    assert got["cli-list-a"]["operators"] == ["alice"]
+    assert got["cli-list-a"]["iterations_done"] == 2
+    assert main(["experiment", "status", "nope", "--redis", redis_server]) == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "EXPERIMENT_IDS:" in err and "gaitpref experiment list" in err
+
+
+def test_experiment_export_writes_json_and_npz(
+    redis_server: str, tmp_path: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import numpy as np
+
+    from shared.schemas.export import ExperimentExport
+
+    _store_two(redis_server)
+    out = tmp_path / "a.json"
+    assert main(["experiment", "export", "cli-list-a", "--redis", redis_server,
+                 "--out", str(out)]) == ExitStatus.OK
+    assert "4 trial, 1 preference, 2 a_star, 1 automatic" in capsys.readouterr().out
+    exp = ExperimentExport.model_validate_json(out.read_text())
+    assert exp.experiment_id == "cli-list-a" and exp.posterior is not None
+    npz = tmp_path / "a.npz"
+    assert main(["experiment", "export", "cli-list-a", "--format", "npz", "--redis",
+                 redis_server, "--out", str(npz)]) == ExitStatus.OK
+    with np.load(npz) as z:
+        assert z["trial.action"].shape == (4, 5)
+    assert main(["experiment", "export", "cli-list-a", "--format", "csv", "--redis",
+                 redis_server]) == ExitStatus.USAGE
+    assert "--format:" in capsys.readouterr().err
+    assert main(["experiment", "export", "cli-list-a", "--format", "npz", "--out", "-",
+                 "--redis", redis_server]) == ExitStatus.USAGE
+    assert "--out:" in capsys.readouterr().err
