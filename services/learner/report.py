@@ -107,12 +107,13 @@ def axis_label(space: ActionSpace, dim: int) -> str:
 
 
 def trial_outcome(t: TrialRecord) -> str:
-    """``walked``, ``fell``, ``solve_failed`` or ``not_run`` (one key of the feasibility map)."""
+    """``walked``, ``fell``, ``solve_failed``, ``not_run`` (the keys of the feasibility map) or
+    ``pending`` (still solving or running)."""
     if t.solve_status == "failed":
         return "solve_failed"
     if t.summary is not None:
         return "walked" if t.summary.walked else "fell"
-    return "not_run"
+    return "not_run" if t.not_run_reason else "pending"
 
 
 # ---- the learner's view ------------------------------------------------------------------------
@@ -329,7 +330,8 @@ def _phase_figure(record: ExperimentRecord, telemetry: Mapping[str, RecordedTele
     ranked_by = "posterior mean μ" if post.learner is not None and not post.problem else \
         "mean forward velocity"
     fig.suptitle(f"Phase portraits of the recorded gaits: worst, middle and best of "
-                 f"{len(ranked)} by {ranked_by}", fontsize=12)
+                 f"{len(ranked)} by {ranked_by}" if ranked else
+                 "Phase portraits of the recorded gaits: no gait recorded yet", fontsize=12)
     for col, (name, gait) in enumerate(picks):
         for row, (joint, left, right) in enumerate(joints):
             ax = axes[row, col]
@@ -373,7 +375,8 @@ def _a_star_figure(record: ExperimentRecord, post: _Posterior, space: ActionSpac
                  fontsize=12)
     if not its:
         for ax in axes:
-            _say(ax, "no iteration told yet: no a*")
+            ax.set_visible(False)
+        _say(fig.add_subplot(111), "No iteration told yet: no a* to show.")
         return fig
     x = np.array([it.iteration for it in its])
     a = np.array([it.a_star for it in its], dtype=float)
@@ -433,27 +436,38 @@ def _trials_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
         if t.mcot_planned is not None:
             has_m = True
             ax_m.plot(x, t.mcot_planned, "D", mfc="none", mec="0.45", ms=6)
-        if t.solve_status == "failed":
+        kind = trial_outcome(t)
+        if kind in ("solve_failed", "not_run"):
+            style = _OUTCOMES[kind]
             for ax in (ax_v, ax_m):
-                ax.axvline(x, color="#c0262d", alpha=0.35, lw=1.0, ls=":")
+                ax.axvline(x, color=style["color"], alpha=0.6, lw=1.0, ls=":")
+            if vi is not None:
+                ax_v.plot(x, t.action[vi], ls="", marker=style["marker"], color=style["color"],
+                          ms=7)
     from matplotlib.lines import Line2D
 
     legend = [Line2D([], [], ls="", marker="o", color="#1f77b4", label="measured (walked)"),
               Line2D([], [], ls="", marker="v", color="#e07b00", label="measured (fell)"),
-              Line2D([], [], ls=":", color="#c0262d", label="solve failed")]
+              *(Line2D([], [], ls=":", marker=_OUTCOMES[k]["marker"],
+                       color=_OUTCOMES[k]["color"], label=_OUTCOMES[k]["label"])
+                for k in ("solve_failed", "not_run"))]
     fig.legend(handles=[Line2D([], [], ls="", marker="o", mfc="none", mec="0.45",
                                label="velocity commanded (action)"),
                         Line2D([], [], ls="", marker="D", mfc="none", mec="0.45",
                                label="MCOT planned (gait NLP)"), *legend],
-               fontsize=9, ncol=5, loc="outside lower center", frameon=False)
+               fontsize=9, ncol=3, loc="outside lower center", frameon=False)
     ax_v.set_ylabel("mean forward velocity [m/s]", fontsize=10)
     ax_m.set_ylabel("MCOT [-]", fontsize=10)
     ax_m.set_xlabel("iteration (gaits A, B, ... side by side)", fontsize=10)
-    ax_m.xaxis.get_major_locator().set_params(integer=True)
-    for ax, has, what in ((ax_v, has_v, "velocity"), (ax_m, has_m, "MCOT")):
+    iterations = sorted({it.iteration for it in record.iterations})
+    if len(iterations) <= 30:
+        ax_m.set_xticks(iterations)
+    else:
+        ax_m.xaxis.get_major_locator().set_params(integer=True)
+    for ax, has, what in ((ax_v, has_v, "a velocity"), (ax_m, has_m, "an MCOT")):
         ax.grid(alpha=0.3)
         if not has:
-            ax.text(0.5, 0.5, f"no trial summary with a {what} yet", transform=ax.transAxes,
+            ax.text(0.5, 0.5, f"no trial summary with {what} yet", transform=ax.transAxes,
                     **_NO_DATA)
     if not rows:
         ax_m.set_xticks([])
@@ -464,7 +478,7 @@ def _trials_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
 
 
 def _feasibility_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
-    trials = [t for it in record.iterations for t in it.trials]
+    trials = [t for it in record.iterations for t in it.trials if trial_outcome(t) != "pending"]
     by_kind: dict[str, list[list[float]]] = {k: [] for k in _OUTCOMES}
     for t in trials:
         by_kind[trial_outcome(t)].append(t.action)
@@ -478,7 +492,7 @@ def _feasibility_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
     if not trials:
         for ax in axes.flat:
             ax.set_visible(False)
-        _say(fig.add_subplot(111), "No action executed yet.")
+        _say(fig.add_subplot(111), "No trial finished yet: no action to place.")
         return fig
     # a small fixed offset per outcome keeps coincident projections of different kinds apart
     offsets = {"walked": (0.0, 0.0), "fell": (0.18, 0.18), "solve_failed": (-0.18, 0.18),
@@ -514,11 +528,14 @@ def _feasibility_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
 def _summary_rows(record: ExperimentRecord, post: _Posterior, space: ActionSpace,
                   n_telemetry: int) -> list[tuple[str, str]]:
     trials = [t for it in record.iterations for t in it.trials]
-    counts = {k: sum(1 for t in trials if trial_outcome(t) == k) for k in _OUTCOMES}
+    counts = {k: sum(1 for t in trials if trial_outcome(t) == k) for k in (*_OUTCOMES,
+                                                                          "pending")}
+    labels = {**{k: v["label"] for k, v in _OUTCOMES.items()}, "pending": "still pending"}
     rows = [
         ("experiment", record.experiment_id),
         ("status", f"{record.status}, {record.iterations_done} iterations told"),
-        ("trials", ", ".join(f"{counts[k]} {v['label']}" for k, v in _OUTCOMES.items())),
+        ("trials", ", ".join(f"{counts[k]} {labels[k]}" for k in labels
+                             if counts[k] or k != "pending")),
         ("recorded telemetry", f"{n_telemetry} trials"),
     ]
     hist = record.a_star_history
@@ -589,6 +606,28 @@ p {{ max-width: 60em; color: #444; }}
 """
 
 
+def draw_figures(
+    record: ExperimentRecord,
+    *,
+    telemetry: Mapping[str, RecordedTelemetry] | None = None,
+    space: ActionSpace | None = None,
+) -> dict[str, Figure]:
+    """The report's figures (file name -> an Agg :class:`Figure`), drawn, not written.
+
+    Args: as :func:`write_report`.
+    """
+    tel = dict(telemetry or {})
+    post, sp = _posterior(record, space)
+    return {
+        "posterior_mean.png": _posterior_figure(post, sp, std=False),
+        "posterior_std.png": _posterior_figure(post, sp, std=True),
+        "phase_portraits.png": _phase_figure(record, tel, post),
+        "a_star.png": _a_star_figure(record, post, sp),
+        "mcot_velocity.png": _trials_figure(record, sp),
+        "feasibility.png": _feasibility_figure(record, sp),
+    }
+
+
 def write_report(
     record: ExperimentRecord,
     out_dir: Path,
@@ -609,19 +648,12 @@ def write_report(
         The files written: :data:`FIGURE_FILES` and ``index.html``.
     """
     tel = dict(telemetry or {})
+    drawn = draw_figures(record, telemetry=tel, space=space)
     post, sp = _posterior(record, space)
     out_dir.mkdir(parents=True, exist_ok=True)
-    drawings = {
-        "posterior_mean.png": lambda: _posterior_figure(post, sp, std=False),
-        "posterior_std.png": lambda: _posterior_figure(post, sp, std=True),
-        "phase_portraits.png": lambda: _phase_figure(record, tel, post),
-        "a_star.png": lambda: _a_star_figure(record, post, sp),
-        "mcot_velocity.png": lambda: _trials_figure(record, sp),
-        "feasibility.png": lambda: _feasibility_figure(record, sp),
-    }
     figures = _figures(record, len(tel))
     for f in figures:
-        _save(drawings[f.file](), out_dir / f.file)
+        _save(drawn[f.file], out_dir / f.file)
     index = out_dir / "index.html"
     index.write_text(_index_html(record, figures, _summary_rows(record, post, sp, len(tel))),
                      encoding="utf-8")
