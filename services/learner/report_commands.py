@@ -40,7 +40,8 @@ def report(
         redis_url, store = redis.url, ExperimentStore.from_settings(redis)
     else:
         store = ExperimentStore.from_url(redis_url)
-    record = store.load(experiment)
+    # SMEMBERS first: the read-only operator user may not SISMEMBER (load's lost-record check)
+    record = store.load(experiment) if experiment in store.ids() else None
     if record is None:
         raise InputError("--experiment", f"no experiment {experiment!r} in {redis_url}",
                          "pass the id given to gaitpref experiment run")

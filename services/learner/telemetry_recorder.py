@@ -211,7 +211,8 @@ class TrialDownsampler:
             final = bool(ev & (EVENT_END | EVENT_FALL))
             if final:
                 self.ended = True
-            if float(frames.t_s[i]) < self._next_t and not final:
+            # a microsecond of slack: float time stamps on a 1 ms grid (a 1 kHz robot)
+            if float(frames.t_s[i]) < self._next_t - 1e-6 and not final:
                 continue
             if self.kept >= self.max_frames:
                 self.truncated = True
