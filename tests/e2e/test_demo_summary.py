@@ -4,7 +4,8 @@ and its machine-readable summary (``gaitpref demo --summary-json``).
 
 Two iterations on cheap gaits (10 nodes, no certificate, run under a test operator's override):
 the figure that matters (answer -> next gait command) and the counts are in the summary, and
-they are the stored record's.
+they are the stored record's; the demo ends with the report written (``--report``), with the
+telemetry of every trial recorded by the experiment service.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from services.learner.report import FIGURE_FILES
 from services.local.demo import default_workers, run_demo
 from services.local.harness import CLI_MODULE, REPO_ROOT
 from shared.schemas.gait import SolverOptions
@@ -29,10 +31,12 @@ KEYS = {"turnaround_s", "a_star_utility", "auto_told", "aborted_trials", "presol
 
 def test_the_demo_writes_its_summary(tmp_path: Path) -> None:
     path = tmp_path / "summary.json"
+    report = tmp_path / "report"
     lines: list[str] = []
     result = run_demo(iterations=2, random_seed=1, trial_steps=4, operator_delay_s=0.5,
                       workers=2, solver_options=CHEAP, allow_uncertified_by="e2e-test",
-                      summary_json=path, echo=lines.append)
+                      summary_json=path, echo=lines.append, workdir=tmp_path / "run",
+                      report=report)
     summary = json.loads(path.read_text())
     assert summary == json.loads(json.dumps(result.summary))
     assert summary.keys() >= KEYS
@@ -54,6 +58,17 @@ def test_the_demo_writes_its_summary(tmp_path: Path) -> None:
         assert its[1].first_command_at_unix_s is not None
     else:
         assert its[0].told is not None and its[0].told.automatic
+    # the report, from the stored record and the telemetry the service recorded
+    ran = [t for it in its for t in it.trials if t.summary is not None]
+    assert ran and set(result.telemetry) == {t.trial_id for t in ran}
+    for t in ran:
+        assert t.summary is not None
+        rec = result.telemetry[t.trial_id or ""]
+        assert rec.n <= t.summary.duration_s * 100 + 2 and rec.n >= 10
+    assert result.report_index == report / "index.html"
+    assert sorted(p.name for p in report.iterdir()) == sorted([*FIGURE_FILES, "index.html"])
+    assert all(0 < (report / f).stat().st_size <= 150_000 for f in FIGURE_FILES)
+    assert any(line.startswith(f"report written to {report / 'index.html'}") for line in lines)
 
 
 def test_the_demo_command_takes_workers_and_summary_json() -> None:
@@ -61,6 +76,6 @@ def test_the_demo_command_takes_workers_and_summary_json() -> None:
     out = subprocess.run([sys.executable, "-m", CLI_MODULE, "demo", "--help"], cwd=REPO_ROOT,
                          capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 0, out.stderr
-    for flag in ("--workers", "--summary-json", "--no-presolve-next"):
+    for flag in ("--workers", "--summary-json", "--no-presolve-next", "--report"):
         assert flag in out.stdout
     assert default_workers(2) == 2 and default_workers(1) == 1 and default_workers(16) == 2
