@@ -87,10 +87,10 @@ KEYS: tuple[KeySpec, ...] = (
     *(KeySpec(k, f"prefer('{k.upper()}')", f"prefer {k.upper()}",
               f"prefer gait {k.upper()} to the other gaits to judge", show=k in "ab")
       for k in SLOT_KEYS),
-    KeySpec("equals_sign", "no_preference", "= no pref", "no preference between the gaits"),
+    KeySpec("equals_sign", "no_preference", "no preference", "no preference between the gaits"),
     KeySpec("space", "estop", "ESTOP", "emergency stop of the robot (always live)",
             priority=True),
-    KeySpec("question_mark", "help", "? help", "show or hide this help"),
+    KeySpec("question_mark", "help", "help", "show or hide this help"),
     KeySpec("q", "quit", "quit", "leave the console (the experiment keeps running)"),
 )
 
@@ -104,8 +104,8 @@ def help_text(keys_: Sequence[KeySpec] = KEYS) -> str:
     slot_specs = [s for s in keys_ if s.action.startswith("prefer(")]
     lines = []
     if slot_specs:
-        lines.append(f"  {shown(slot_specs[0])} ... {shown(slot_specs[-1])}  prefer that slot "
-                     "to every other gait to judge")
+        keys_range = f"{shown(slot_specs[0])} ... {shown(slot_specs[-1])}"
+        lines.append(f"  {keys_range:<9}  prefer that slot to every other gait to judge")
     lines += [f"  {shown(s):<9}  {s.help}" for s in keys_ if s not in slot_specs]
     lines.append("Every answer shows the experiment's acknowledgement or its rejection.")
     return "\n".join(lines)
@@ -476,6 +476,7 @@ class ConsoleLink:
 def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
               refresh_s: float = 0.2) -> Any:
     """The Textual app over ``link`` (a started :class:`ConsoleLink`)."""
+    from rich.text import Text
     from textual.app import App, ComposeResult
     from textual.binding import Binding
     from textual.containers import Horizontal, Vertical
@@ -492,7 +493,8 @@ def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
         #slots { height: auto; max-height: 16; }
         #reasons { height: auto; padding: 0 1; color: $text-muted; }
         #strip-caption { height: 1; padding: 0 1; }
-        .strip { height: 4; }
+        #strips { height: auto; }
+        .strip { height: 1; margin: 0 0 1 0; }
         .strip-label { width: 18; padding: 0 1; }
         Sparkline { width: 1fr; }
         #help { display: none; border: round $accent; padding: 0 1; height: auto; }
@@ -508,25 +510,25 @@ def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
             self._seen = -1
 
         def compose(self) -> ComposeResult:
-            yield Static(header_text(model), id="header")
+            yield Static(header_text(model), id="header", markup=False)
             table: DataTable[str] = DataTable(id="slots", cursor_type="none",
                                               zebra_stripes=True)
             yield table
-            yield Static("", id="reasons")
-            yield Static("telemetry: no trial yet", id="strip-caption")
-            with Vertical():
+            yield Static("", id="reasons", markup=False)
+            yield Static("telemetry: no trial yet", id="strip-caption", markup=False)
+            with Vertical(id="strips"):
                 for wid, label in (("pitch", "pitch [rad]"), ("hip", "hip height [m]"),
                                    ("torque", "|torque| [N m]")):
                     with Horizontal(classes="strip"):
-                        yield Static(label, classes="strip-label")
+                        yield Static(label, classes="strip-label", markup=False)
                         yield Sparkline([], id=f"spark-{wid}", summary_function=max)
-            yield Static(help_text(), id="help")
-            yield Static("", id="feedback")
+            yield Static(help_text(), id="help", markup=False)
+            yield Static("", id="feedback", markup=False)
             yield Footer()
 
         def on_mount(self) -> None:
             table = self.query_one("#slots", DataTable)
-            table.add_columns(*SLOT_COLUMNS)
+            table.add_columns(*(Text(c) for c in SLOT_COLUMNS))
             self.set_interval(refresh_s, self.redraw)
             self.run_worker(self._first_state, thread=True, exit_on_error=False)
             model.note(f"watching experiment {model.experiment_id} and robot {model.robot_id}"
@@ -547,8 +549,9 @@ def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
             rows = slot_rows(model)
             for r in rows:
                 mark = "*" if r.judge else " "
-                table.add_row(f"{mark}{r.slot}", r.action, r.status, r.certificate, r.walked,
-                              r.steps, r.velocity_mps, r.mcot, r.tracking_rad, r.impact_mps)
+                table.add_row(*(Text(c) for c in (
+                    f"{mark}{r.slot}", r.action, r.status, r.certificate, r.walked, r.steps,
+                    r.velocity_mps, r.mcot, r.tracking_rad, r.impact_mps)))
             reasons = [f"{r.slot}: {r.reason}" for r in rows if r.reason]
             self.query_one("#reasons", Static).update("\n".join(reasons))
             running = model.running_trial()

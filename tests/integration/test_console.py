@@ -3,11 +3,12 @@ embedded stack (a real redis-server, a Celery worker, the bridge's zenoh router 
 simulated robot, the experiment service in a thread), driven by ``send-keys`` and read by
 ``capture-pane``.
 
-One walk through an operator's seat: the console shows the prompt with both gaits' trial
-summaries and the last trial's telemetry; a key for a slot that is not in the prompt is
-rejected by the service with its reason; ``b`` is acknowledged and is the preference in the
-stored record (with the operator's name); ``space`` stops the robot (its ``estopped`` status is
-shown); ``?`` shows the help; ``q`` quits and saves an SVG screenshot. The tmux server (a
+One walk through an operator's seat (the console opened before the experiment starts): the
+console shows the prompt with both gaits' trial summaries and the last trial's telemetry; a key
+for a slot that is not in the prompt is rejected by the service with its reason; ``space``
+stops the robot (its ``estopped`` status is shown); ``?`` shows the help; the key of the
+winner is acknowledged and is the preference in the stored record (with the operator's name);
+``q`` quits and saves an SVG screenshot. The tmux server (a
 private socket) and the console are stopped by pid at the end.
 """
 
@@ -69,7 +70,9 @@ class Tmux:
         self.tmux("send-keys", "-t", "console", *keys)
 
     def screen(self) -> str:
-        return self.tmux("capture-pane", "-p", "-t", "console")
+        text = self.tmux("capture-pane", "-p", "-t", "console")
+        (self.socket.parent / "screen.txt").write_text(text + "\n")  # the last, for failures
+        return text
 
     def wait_screen(self, predicate: Callable[[str], bool], *, timeout_s: float = 60.0,
                     what: str = "") -> str:
@@ -184,14 +187,17 @@ def test_the_console_answers_stops_and_shows_acks(
     store = ExperimentStore.from_url(redis_server)
     svg = tmp_path / "console.svg"
     exit_file = tmp_path / "exit"
-    command = (f"cd {REPO_ROOT} && OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 "
+    command = (f"cd {REPO_ROOT} && unset COLUMNS LINES && "  # pytest's COLUMNS: 80 wide
+               "OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 "
                f"GAITPREF_EXPERIMENT_REQUIRE_DURABLE_STORE=false "
                f"{sys.executable} -m {CLI_MODULE} operate --experiment {eid} "
                f"--connect {robot.endpoint} --robot-id {robot.robot_id} --operator alice "
                f"--screenshot {svg}; echo $? > {exit_file}; sleep 120")  # a crash stays on screen
-    with Service(settings):
-        tmux = Tmux(tmp_path / "tmux.sock", command)
-        try:
+    # the operator opens the console first: it sees every trial's summary and telemetry live
+    tmux = Tmux(tmp_path / "tmux.sock", command)
+    try:
+        tmux.wait_screen(lambda s: "waiting for its state" in s, what="the console's start")
+        with Service(settings):
             # the prompt: both gaits walked, their summaries and the last trial's telemetry
             rec = wait_record(store, eid, prompt_with_two, timeout_s=180.0)
             cur = rec.current
@@ -214,6 +220,15 @@ def test_the_console_answers_stops_and_shows_acks(
             screen = tmux.wait_screen(lambda s: "rejected:" in s, what="the rejection")
             rejection = next(line for line in screen.splitlines() if "rejected:" in line)
             assert f"{unknown}>" in rejection and "Fix" in screen
+            # estop: always live; the robot's answer is shown
+            tmux.send("Space")
+            tmux.wait_screen(lambda s: "EMERGENCY STOP sent" in s and "emergency-stopped" in s,
+                             what="the emergency stop and the robot's estopped status")
+            # the help (the screen of docs/console.txt)
+            tmux.send("?")
+            screen = tmux.wait_screen(lambda s: "no preference between the gaits" in s,
+                                      what="the help")
+            (tmp_path / "console.txt").write_text(screen.rstrip() + "\n")
             # the answer: acknowledged on screen, stored as this operator's preference
             winner = walked[-1]
             tmux.send(winner.lower())
@@ -224,15 +239,7 @@ def test_the_console_answers_stops_and_shows_acks(
             assert [(p.winner, p.loser) for p in pref.pairs] == [
                 (winner, s) for s in walked if s != winner]
             assert pref.reason == "operator console"
-            # estop: always live; the robot's answer is shown
-            tmux.send("Space")
-            tmux.wait_screen(lambda s: "EMERGENCY STOP sent" in s and "emergency-stopped" in s,
-                             what="the emergency stop and the robot's estopped status")
-            # help, then quit (with the screenshot)
-            tmux.send("?")
-            screen = tmux.wait_screen(lambda s: "no preference between the gaits" in s,
-                                      what="the help")
-            (tmp_path / "console.txt").write_text(screen + "\n")
+            # quit (the SVG of docs/console.svg)
             tmux.send("q")
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline and not exit_file.exists():
@@ -244,6 +251,6 @@ def test_the_console_answers_stops_and_shows_acks(
                 out = Path(os.environ[CAPTURE_ENV])
                 shutil.copy(tmp_path / "console.txt", out / "console.txt")
                 shutil.copy(svg, out / "console.svg")
-        finally:
-            tmux.stop()
-        assert not _alive(tmux.pane_pid) and not _alive(tmux.server_pid)
+    finally:
+        tmux.stop()
+    assert not _alive(tmux.pane_pid) and not _alive(tmux.server_pid)
