@@ -540,9 +540,9 @@ def _summary_rows(record: ExperimentRecord, post: _Posterior, space: ActionSpace
     ]
     hist = record.a_star_history
     if hist:
-        rows.append(("a*", ", ".join(f"{_SHORT.get(n, n)} {v:g} {p.unit}" for n, v, p in
-                                     zip(space.names, hist[-1], space.parameters,
-                                         strict=True))))
+        rows.append(("a*", ", ".join(
+            f"{_SHORT.get(n, n)} {v:g}" + ("" if p.unit in ("-", "") else f" {p.unit}")
+            for n, v, p in zip(space.names, hist[-1], space.parameters, strict=True))))
     if not post.problem and post.best_index is not None:
         rows.append(("μ(a*), σ(a*)", f"{post.mean[post.best_index]:.3f}, "
                      f"{post.std[post.best_index]:.3f}"))
@@ -575,10 +575,35 @@ def _figures(record: ExperimentRecord, n_telemetry: int) -> tuple[ReportFigure, 
     )
 
 
+def _iteration_rows(record: ExperimentRecord) -> list[list[str]]:
+    """One row per iteration: its gaits and how each ended, the answer, a*."""
+    out: list[list[str]] = []
+    for it in record.iterations:
+        gaits = []
+        for t in it.trials:
+            s = t.summary
+            how = (f"{s.steps_taken} steps, {s.mean_forward_velocity_mps:.2f} m/s"
+                   + (f", MCOT {s.mcot:.2f}" if s.mcot is not None else "")
+                   + ("" if s.walked else f", {s.outcome}")) if s else t.status.replace("_", " ")
+            gaits.append(f"{t.slot}: {how}")
+        if it.preference is not None:
+            answer = ("no preference" if it.preference.no_preference else
+                      ", ".join(f"{p.winner} ≻ {p.loser}" for p in it.preference.pairs))
+        elif it.told is not None and it.told.automatic:
+            answer = "automatic (fewer than two gaits walked)"
+        else:
+            answer = it.phase.replace("_", " ")
+        a_star = "" if it.a_star is None else "[" + ", ".join(f"{v:g}" for v in it.a_star) + "]"
+        out.append([str(it.iteration), "; ".join(gaits), answer, a_star])
+    return out
+
+
 def _index_html(record: ExperimentRecord, figures: Sequence[ReportFigure],
                 rows: list[tuple[str, str]]) -> str:
     e = html.escape
     table = "\n".join(f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in rows)
+    iterations = "\n".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>"
+                           for r in _iteration_rows(record))
     body = "\n".join(
         f'<section><h2>{e(f.title)}</h2><p>{e(f.caption)}</p>'
         f'<a href="{e(f.file)}"><img src="{e(f.file)}" alt="{e(f.title)}"></a></section>'
@@ -595,6 +620,7 @@ th {{ color: #555; font-weight: 600; }}
 section {{ margin: 2em 0; }}
 img {{ max-width: 100%; border: 1px solid #ddd; }}
 p {{ max-width: 60em; color: #444; }}
+table.its td, table.its th {{ border-top: 1px solid #e4e4e4; font-size: 0.92em; }}
 </style></head>
 <body>
 <h1>Experiment {e(record.experiment_id)}</h1>
@@ -602,6 +628,10 @@ p {{ max-width: 60em; color: #444; }}
 {table}
 </table>
 {body}
+<section><h2>Iterations</h2>
+<table class="its"><tr><th>iteration</th><th>gaits</th><th>answer</th><th>a* after it</th></tr>
+{iterations}
+</table></section>
 </body></html>
 """
 
