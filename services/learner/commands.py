@@ -254,13 +254,26 @@ def experiment_export(
                                  "stdout, json only)")
     ] = None,
     redis_url: RedisOption = None,
+    with_gaits: Annotated[
+        bool, typer.Option("--gaits/--no-gaits", help="read each solved gait and its "
+                           "certificate from the workers' gait cache (default: on)")
+    ] = True,
+    cache_redis: Annotated[
+        str | None, typer.Option("--cache-redis", help="Redis of the gait cache (default: the "
+                                 "experiment settings' optimizer cache)")
+    ] = None,
 ) -> None:
     """Export every action, gait, trial summary, answer, a* and the posterior of one
     experiment (schema: shared/schemas/export.py)."""
     import time
     from pathlib import Path
 
-    from services.learner.export import EXPORT_FORMATS, build_export, write_export
+    from services.learner.export import (
+        EXPORT_FORMATS,
+        build_export,
+        gait_ids,
+        write_export,
+    )
 
     if fmt not in EXPORT_FORMATS:
         raise InputError("--format", f"is {fmt!r}", f"pass one of {', '.join(EXPORT_FORMATS)}")
@@ -268,7 +281,15 @@ def experiment_export(
         raise InputError("--out", "is - (stdout) with --format npz",
                          "name a file for npz, or use --format json")
     record = _load_record(experiment_id, redis_url, field="EXPERIMENT_ID")
-    export = build_export(record, now_unix_s=time.time())
+    gaits: dict[str, Any] = {}
+    ids = gait_ids(record)
+    if with_gaits and ids:
+        gaits = _read_gait_cache(ids, cache_redis)
+        if len(gaits) < len(ids):
+            typer.echo(f"note: {len(ids) - len(gaits)} of {len(ids)} gaits are not in the gait "
+                       "cache (expired or another cache); their trials are exported without "
+                       "them", err=True)
+    export = build_export(record, now_unix_s=time.time(), gaits=gaits)
     if out == "-":
         typer.echo(export.model_dump_json(indent=2))
         return
@@ -277,6 +298,31 @@ def experiment_export(
     typer.echo(f"experiment {experiment_id}: {len(export.entries)} entries "
                f"({', '.join(f'{len(export.of_kind(k))} {k}' for k in _kinds(export))}) "
                f"written to {path}")
+
+
+def _read_gait_cache(ids: list[str], cache_redis: str | None) -> dict[str, Any]:
+    """The cached gaits of ``ids`` (``export --gaits``).
+
+    Raises:
+        ServiceUnavailableError: the cache's Redis is unreachable (with the fix).
+    """
+    from services.learner.experiment_settings import ExperimentSettings
+    from services.learner.export import read_gaits
+    from services.optimizer_worker.client import gait_cache
+    from services.optimizer_worker.settings import OptimizerClientSettings
+    from shared.errors import ServiceUnavailableError
+    from shared.redis_client import TRANSIENT_REDIS_ERRORS, RedisSettings
+
+    if cache_redis is None:
+        optimizer = build_settings(ExperimentSettings).optimizer
+    else:
+        optimizer = OptimizerClientSettings(redis=RedisSettings(url=cache_redis))
+    try:
+        return read_gaits(gait_cache(optimizer), ids)
+    except TRANSIENT_REDIS_ERRORS as exc:
+        raise ServiceUnavailableError(
+            f"gait cache ({optimizer.resolved_cache_url}): unreachable ({exc}). Fix: pass "
+            "--cache-redis, or --no-gaits to export without the gaits") from exc
 
 
 def _kinds(export: Any) -> list[str]:

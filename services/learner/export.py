@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -27,10 +28,15 @@ from shared.schemas.export import (
     AutomaticEntry,
     ExperimentExport,
     ExportEntry,
+    GaitEntry,
     PosteriorExport,
     PreferenceEntry,
     TrialEntry,
 )
+
+if TYPE_CHECKING:
+    from services.optimizer_worker.cache import GaitCache
+    from shared.schemas.gait import GaitResult
 
 EXPORT_FORMATS = ("json", "npz")
 
@@ -52,15 +58,63 @@ def _posterior(record: ExperimentRecord) -> PosteriorExport | None:
     )
 
 
-def build_export(record: ExperimentRecord, *, now_unix_s: float) -> ExperimentExport:
-    """Every action, gait, trial summary, answer and ``a*`` of ``record``, and its posterior.
-
-    Entries are in the order they happened within each iteration: its trials, then its answer
-    (or the automatic feedback), then ``a*``.
-    """
-    entries: list[ExportEntry] = []
+def gait_ids(record: ExperimentRecord) -> list[str]:
+    """The distinct gait cache ids of the record's trials, in order of first use."""
+    seen: dict[str, None] = {}
     for it in record.iterations:
         for t in it.trials:
+            if t.gait_id is not None:
+                seen.setdefault(t.gait_id, None)
+    return list(seen)
+
+
+def read_gaits(cache: GaitCache, ids: list[str]) -> dict[str, GaitResult]:
+    """The cached gaits of ``ids`` (ids not in the cache, or not cache ids, are left out).
+
+    Raises:
+        redis.exceptions.ConnectionError: the cache's Redis is unreachable.
+    """
+    wanted = []
+    for gid in ids:
+        try:
+            wanted.append((gid, cache.parse_id(gid)))
+        except ValueError:
+            continue
+    found = cache.get_many([k for _, k in wanted])
+    return {gid: g for (gid, _), g in zip(wanted, found, strict=True) if g is not None}
+
+
+def _gait_entry(iteration: int, gait_id: str, g: GaitResult, t_unix_s: float | None
+                ) -> GaitEntry:
+    cert = g.certificate
+    return GaitEntry(
+        iteration=iteration, t_unix_s=t_unix_s, gait_id=gait_id, action=list(g.action),
+        alpha=g.alpha, step_time_s=g.step_time_s, theta_plus=g.theta_plus,
+        theta_minus=g.theta_minus, x0=list(g.x0), mcot=g.mcot, peak_torque_nm=g.peak_torque_nm,
+        min_normal_force_n=g.min_normal_force_n, max_friction_ratio=g.max_friction_ratio,
+        certified=None if cert is None else cert.certified, certificate=cert,
+    )
+
+
+def build_export(
+    record: ExperimentRecord, *, now_unix_s: float,
+    gaits: Mapping[str, GaitResult] | None = None,
+) -> ExperimentExport:
+    """Every action, gait, trial summary, answer and ``a*`` of ``record``, and its posterior.
+
+    Entries are in the order they happened within each iteration: each gait of ``gaits`` (by
+    gait cache id; :func:`read_gaits`) before its first trial, the trials, then the answer (or
+    the automatic feedback), then ``a*``.
+    """
+    gaits = gaits or {}
+    entries: list[ExportEntry] = []
+    shown: set[str] = set()
+    for it in record.iterations:
+        for t in it.trials:
+            gid = t.gait_id
+            if gid is not None and gid in gaits and gid not in shown:
+                shown.add(gid)
+                entries.append(_gait_entry(it.iteration, gid, gaits[gid], t.solved_at_unix_s))
             entries.append(TrialEntry(
                 iteration=it.iteration, t_unix_s=t.command_at_unix_s or t.solved_at_unix_s,
                 slot=t.slot, action=t.action, gait_id=t.gait_id, status=t.status,

@@ -4,6 +4,9 @@ An :class:`ExperimentExport` is the stored :class:`~shared.schemas.experiment.Ex
 laid out for analysis: a time-ordered list of *entries*, each tagged by its ``kind``, and the
 learner's posterior over the executed actions. Kinds today:
 
+* ``gait`` -- a solved gait, once, before its first trial (from the gait cache, when the export
+  reads it): the Bezier gait (alpha, phase range, x0, step time), the NLP's figures and the
+  whole certificate;
 * ``trial`` -- one gait of one iteration: its action, solve, certificate verdict and trial
   summary (walked, steps, velocity, MCOT, tracking error, impact speed);
 * ``preference`` -- an accepted operator answer (pairs or no preference), who and when;
@@ -30,6 +33,7 @@ from shared.schemas.experiment import (
     SlotStatus,
     ToldFeedback,
 )
+from shared.schemas.gait import GaitCertificate
 
 EXPORT_SCHEMA_NAME = "gaitpref.experiment_export"
 
@@ -59,6 +63,27 @@ class TrialEntry(_Entry):
     trial_id: str | None = None
     not_run_reason: str = ""
     summary: TrialSummary | None = None
+
+
+class GaitEntry(_Entry):
+    """A solved gait (``iteration``: its first trial's), from the gait cache."""
+
+    kind: Literal["gait"] = "gait"
+    gait_id: str
+    action: Action
+    #: ``(4, 6)`` Bezier coefficients of the actuated outputs [rad].
+    alpha: list[list[float]]
+    step_time_s: float
+    theta_plus: float
+    theta_minus: float
+    #: ``(14,)`` the post-impact state ``(q, v)``.
+    x0: list[float]
+    mcot: float
+    peak_torque_nm: float
+    min_normal_force_n: float
+    max_friction_ratio: float
+    certified: bool | None
+    certificate: GaitCertificate | None = None
 
 
 class PreferenceEntry(_Entry):
@@ -91,9 +116,10 @@ class AStarEntry(_Entry):
 
 
 ExportEntry = Annotated[
-    TrialEntry | PreferenceEntry | AutomaticEntry | AStarEntry, Field(discriminator="kind")
+    GaitEntry | TrialEntry | PreferenceEntry | AutomaticEntry | AStarEntry,
+    Field(discriminator="kind"),
 ]
-ENTRY_KINDS: tuple[str, ...] = ("trial", "preference", "automatic", "a_star")
+ENTRY_KINDS: tuple[str, ...] = ("gait", "trial", "preference", "automatic", "a_star")
 
 
 class PosteriorExport(BaseModel):

@@ -12,7 +12,9 @@ three operators, each its own zenoh session.
 * an answer sent to another experiment's key is dropped by the router (the operator may not
   publish there): no ack, nothing in that experiment's record or log;
 * an answer for another experiment sent on the operator's own key is rejected by its own
-  experiment (``experiment_id``), with the reason, and recorded in no other experiment.
+  experiment (``experiment_id``), with the reason, and recorded in no other experiment;
+* ``gaitpref experiment export`` of one holds its own answers, every trial and every solved
+  gait (read from the workers' gait cache), and the posterior.
 """
 
 from __future__ import annotations
@@ -152,7 +154,7 @@ def answer_for(rec: ExperimentRecord, operator: str) -> Preference:
 
 
 def test_three_experiments_progress_and_keep_their_answers_apart(
-    redis_server: str, worker: Any, network: tuple[Network, list[str]]
+    redis_server: str, worker: Any, network: tuple[Network, list[str]], tmp_path: Path
 ) -> None:
     net, eids = network
     rs = RedisSettings(url=redis_server)
@@ -227,3 +229,19 @@ def test_three_experiments_progress_and_keep_their_answers_apart(
             assert (mid in text) == (eid == a and mid.startswith("wrong-")), (eid, mid)
         for mid in others:
             assert mid not in text
+    # the export of one: its own answers and trials, and the solved gaits from the real cache
+    from services.local.cli import main
+    from shared.schemas.export import ExperimentExport
+
+    out = tmp_path / "a.json"
+    assert main(["experiment", "export", a, "--redis", redis_server, "--cache-redis",
+                 redis_server, "--out", str(out)]) == 0
+    exp = ExperimentExport.model_validate_json(out.read_text())
+    rec_a = store.load(a)
+    assert rec_a is not None
+    assert {e.message_id for e in exp.of_kind("preference")} == sent_ids[a]
+    assert len(exp.of_kind("trial")) == sum(len(it.trials) for it in rec_a.iterations)
+    solved = {t.gait_id for it in rec_a.iterations for t in it.trials
+              if t.solve_status == "solved" and t.gait_id is not None}
+    assert solved and {g.gait_id for g in exp.of_kind("gait")} == solved
+    assert exp.posterior is not None and len(exp.posterior.mean) == len(exp.posterior.actions)

@@ -123,17 +123,19 @@ def test_experiment_export_writes_json_and_npz(
     _store_two(redis_server)
     out = tmp_path / "a.json"
     assert main(["experiment", "export", "cli-list-a", "--redis", redis_server,
-                 "--out", str(out)]) == ExitStatus.OK
-    assert "4 trial, 1 preference, 2 a_star, 1 automatic" in capsys.readouterr().out
+                 "--cache-redis", redis_server, "--out", str(out)]) == ExitStatus.OK
+    got = capsys.readouterr()
+    assert "4 trial, 1 preference, 2 a_star, 1 automatic" in got.out
+    assert "4 of 4 gaits are not in the gait cache" in got.err
     exp = ExperimentExport.model_validate_json(out.read_text())
     assert exp.experiment_id == "cli-list-a" and exp.posterior is not None
     npz = tmp_path / "a.npz"
     assert main(["experiment", "export", "cli-list-a", "--format", "npz", "--redis",
-                 redis_server, "--out", str(npz)]) == ExitStatus.OK
+                 redis_server, "--no-gaits", "--out", str(npz)]) == ExitStatus.OK
     with np.load(npz) as z:
         assert z["trial.action"].shape == (4, 5)
     assert main(["experiment", "export", "cli-list-a", "--format", "csv", "--redis",
-                 redis_server]) == ExitStatus.USAGE
+                 redis_server, "--no-gaits"]) == ExitStatus.USAGE
     assert "--format:" in capsys.readouterr().err
     assert main(["experiment", "export", "cli-list-a", "--format", "npz", "--out", "-",
                  "--redis", redis_server]) == ExitStatus.USAGE

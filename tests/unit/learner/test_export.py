@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from services.learner.experiment import make_learner
-from services.learner.export import build_export, export_columns, write_export
+from services.learner.export import build_export, export_columns, gait_ids, write_export
 from shared.action_space import ActionSpace
 from shared.errors import InputError
 from shared.schemas.bridge import TrialSummary
@@ -25,6 +25,7 @@ from shared.schemas.experiment import (
     TrialRecord,
 )
 from shared.schemas.export import ENTRY_KINDS, ExperimentExport
+from shared.schemas.gait import EssentialValues, GaitResult
 
 
 def _summary(tid: str, *, walked: bool, v: float, mcot: float | None) -> TrialSummary:
@@ -138,3 +139,35 @@ def test_npz_tabulates_every_kind_and_keeps_the_json(tmp_path: Path) -> None:
 def test_an_unknown_format_is_refused(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="--format"):
         write_export(build_export(make_record(), now_unix_s=1.0), tmp_path / "x", fmt="csv")
+
+
+def _gait(action: list[float]) -> GaitResult:
+    """A well-formed solved gait (test data; no solver involved)."""
+    return GaitResult(
+        model_id="m", options_hash="h", action=action, success=True, status="Solve_Succeeded",
+        message="", iterations=10, wall_time_s=1.5, max_violation=1e-9,
+        alpha=[[0.1 * k] * 6 for k in range(4)], step_time_s=0.7, theta_plus=-0.1,
+        theta_minus=0.1, x0=[0.0] * 14,
+        essential=EssentialValues(velocity_mps=action[0], clearance_tau=action[1],
+                                  min_clearance_m=action[2], impact_velocity_mps=action[3],
+                                  step_length_m=action[4]),
+        mcot=0.3, peak_torque_nm=50.0, min_normal_force_n=20.0, max_friction_ratio=0.2)
+
+
+def test_each_cached_gait_comes_once_before_its_first_trial(tmp_path: Path) -> None:
+    rec = make_record()
+    ids = gait_ids(rec)
+    assert ids == ["g0A", "g0B", "g1A", "g1B"]
+    gaits = {"g0B": _gait(rec.iterations[0].actions[1]),
+             "g1A": _gait(rec.iterations[1].actions[0])}
+    exp = build_export(rec, now_unix_s=1.0, gaits=gaits)
+    kinds = [e.kind for e in exp.entries]
+    assert kinds[:4] == ["trial", "gait", "trial", "preference"]
+    assert kinds[5:7] == ["gait", "trial"]
+    g = exp.of_kind("gait")
+    assert [e.gait_id for e in g] == ["g0B", "g1A"]
+    assert g[0].alpha == gaits["g0B"].alpha and g[0].certified is None
+    path = tmp_path / "g.npz"
+    write_export(exp, path, fmt="npz")
+    with np.load(path) as z:
+        assert z["gait.x0"].shape == (2, 14) and z["gait.mcot"].tolist() == [0.3, 0.3]
