@@ -498,7 +498,10 @@ def operate(
 
     settings = build_settings(ExperimentSettings, given(zenoh={"connect": connect},
                                                         robot_id=robot_id))
-    experiment_key(experiment, "state")  # a bad id is a usage error, before any session
+    try:  # a bad id is a usage error, before any session
+        experiment_key(experiment, "state")
+    except InputError as exc:
+        raise InputError("--experiment", exc.problem, exc.fix) from None
     as_operator = _operator_identity(settings.zenoh, operator)
     if as_operator is not None:
         preference_key(experiment, as_operator)

@@ -140,3 +140,16 @@ def test_experiment_export_writes_json_and_npz(
     assert main(["experiment", "export", "cli-list-a", "--format", "npz", "--out", "-",
                  "--redis", redis_server]) == ExitStatus.USAGE
     assert "--out:" in capsys.readouterr().err
+
+
+def test_operate_refuses_a_bad_experiment_id_or_operator(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    assert main(["operate", "--experiment", "bad id"]) == ExitStatus.USAGE
+    assert "--experiment:" in capsys.readouterr().err
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__MODE", "client")
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__USERNAME", "operator-alice")
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__PASSWORD", "x")
+    assert main(["operate", "--experiment", "e1", "--operator", "bob"]) == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "--operator:" in err and "operator-alice" in err
