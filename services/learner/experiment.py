@@ -32,6 +32,21 @@ Algorithm 1 on hardware). Each iteration:
 The record (:class:`~shared.schemas.experiment.ExperimentRecord`, learner state included) is
 written to the store after every change, so a restarted service continues exactly where the
 last one stopped: the same pending batch, the trials not yet run, the prompt not yet answered.
+
+Trials are idempotent across restarts and watched by liveness, not timeouts:
+
+* a trial id is stored before its gait is sent. A service that finds one with no outcome (left
+  by a killed service, or unanswered) asks the bridge (``trial/query``) before anything else:
+  a finished trial's summary is adopted, a started one is adopted and its summary awaited, one
+  never started or unknown to the bridge is recorded as an aborted attempt and the gait is
+  sent again. So a gait never walks twice, and a restart never refuses its own gait;
+* a refusal because a trial is running (``TrialState.running_trial_id``) is never stored as
+  the gait's outcome: the service's own earlier attempt is adopted, another one waited out;
+* the robot client watches the bridge's and the robot's liveliness tokens: a token lost while a
+  trial runs marks the attempt aborted with the reason at once (an
+  :class:`~shared.schemas.experiment.AbortedAttempt`, not a data point), and the gait is run
+  again, under a new trial id, once both tokens are back. ``trial_timeout_s`` (a few times the
+  longest trial) only bounds a hung bridge or robot.
 A preference is told on a copy of the learner and adopted only once the record holding it is
 stored: a failed write loses nothing and changes nothing.
 
@@ -64,14 +79,18 @@ from services.learner.linecospar import LineCoSparNLP
 from shared import keys
 from shared.action_space import ActionSpace
 from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
+from shared.robot_client import LinkLostError
 from shared.schemas.bridge import (
     GaitCommand,
+    TrialQueryReply,
     TrialState,
     TrialSummary,
     clip_reason,
     payload_excerpt,
 )
 from shared.schemas.experiment import (
+    AbortedAttempt,
+    AbortKind,
     ExperimentConfig,
     ExperimentError,
     ExperimentPhase,
@@ -157,11 +176,31 @@ class TrialRunner(Protocol):
     """Runs one gait on the robot (e.g. :class:`shared.robot_client.RobotClient`)."""
 
     def run_trial(
-        self, command: GaitCommand, *, timeout_s: float = 120.0
+        self, command: GaitCommand, *, timeout_s: float = 120.0, require_link: bool = False
     ) -> TrialSummary | TrialState:
         """Run the gait; the summary, or the ``refused`` state if the bridge refused it.
 
-        Raises ``ServiceUnavailableError`` if the bridge does not answer in time."""
+        Raises ``ServiceUnavailableError`` if the bridge does not answer in time, and its
+        subclass ``LinkLostError`` (with ``require_link``) once the bridge's or the robot's
+        liveliness token is lost."""
+        ...
+
+    def wait_link(self, *, timeout_s: float) -> str:
+        """Wait for the bridge's and the robot's tokens; "" once present, else why not."""
+        ...
+
+    def query_trial(self, trial_id: str, *, timeout_s: float = 3.0) -> TrialQueryReply | None:
+        """What the bridge knows of ``trial_id``; None without an answer."""
+        ...
+
+    def adopt(self, trial_id: str) -> None:
+        """Take over a trial an earlier process sent (its states and summary count)."""
+        ...
+
+    def wait_summary(self, trial_id: str, timeout_s: float = 60.0, *,
+                     require_link: bool = False) -> TrialSummary:
+        """The summary of an adopted trial (``ServiceUnavailableError`` / ``LinkLostError``
+        as :meth:`run_trial`)."""
         ...
 
 
@@ -237,7 +276,8 @@ class ExperimentService:
         clock: wall clock [s since the epoch] for the record's timestamps.
         on_state: called with every new :class:`ExperimentState` (the zenoh edge publishes it).
         on_event: progress callback ``(event, record)``: ``proposed``, ``solved``,
-            ``trial``, ``awaiting``, ``told``, ``finished``.
+            ``trial``, ``aborted`` (an attempt given up, see :class:`AbortedAttempt`),
+            ``awaiting``, ``told``, ``finished``.
     """
 
     def __init__(
@@ -276,6 +316,9 @@ class ExperimentService:
         #: ``(iteration, walking slots, failed slots)`` the pre-solves were planned for.
         self._presolve_plan: tuple[Any, ...] | None = None
         self._plan_lock = threading.Lock()
+        #: Trial ids this process sent or settled (asked the bridge about), and adopted.
+        self._settled: set[str] = set()
+        self._trials_adopted: set[str] = set()
         self.preference_key = keys.experiment_key(experiment_id, keys.EXPERIMENT_PREFERENCE_LEAF)
 
     # ---- state -----------------------------------------------------------------------------
@@ -707,7 +750,8 @@ class ExperimentService:
 
     def _run_trial(self, k: int, result: GaitResult, stop: threading.Event,
                    *, solving: Sequence[int] = ()) -> None:
-        """Run gait ``k`` on the robot (retried while the bridge does not answer).
+        """Run gait ``k`` on the robot: settle the attempt left in flight first (adopt it or
+        record it aborted), retry while the bridge does not answer or the link is lost.
 
         Args:
             solving: the slots of the batch still solving meanwhile (for the state message).
@@ -720,18 +764,33 @@ class ExperimentService:
                 t = cur.trials[k]
                 if t.trial_done:
                     return
-                if t.trial_attempts >= self.config.trial_attempts:
+                unanswered = t.trial_attempts - len(t.aborted_attempts)
+                if unanswered >= self.config.trial_attempts:
                     raise ServiceUnavailableError(
                         f"experiment {self.experiment_id}: gait {t.slot} of iteration "
-                        f"{cur.iteration} got no trial summary in {t.trial_attempts} attempts "
+                        f"{cur.iteration} got no trial summary in {unanswered} attempts "
                         f"({last_error or 'no answer'}). Fix: start the robot bridge and the "
                         "robot (gaitpref bridge, gaitpref sim-robot), then run the service "
                         "again: it resumes with this trial"
                     )
+                previous = t.trial_id
+            if stop.is_set():
+                return
+            if previous is not None and previous not in self._settled:
+                self._settle(k, previous, stop)
+                continue
+            self._wait_for_link(stop)
+            if stop.is_set():
+                return
+            with self._lock:
+                cur = self.record.current
+                assert cur is not None
+                t = cur.trials[k]
                 # readable prefix, unguessable suffix: no one can address a trial in advance
                 tid = (f"{self.experiment_id}-i{cur.iteration}-{t.slot}-a{t.trial_attempts}-"
                        f"{secrets.token_hex(8)}")
                 t = self._set_trial(k, trial_id=tid, trial_attempts=t.trial_attempts + 1)
+                self._settled.add(tid)
                 self._phase = "running"
                 if t.uncertified_override_by is not None:
                     log.warning(
@@ -745,31 +804,184 @@ class ExperimentService:
                 self._publish(f"iteration {cur.iteration}: running gait {t.slot} ({tid})"
                               f"{meanwhile}")
                 command = self._trial_command(cur, k, result, tid)
-            if stop.is_set():
-                return
             sent_at = self.clock()
             try:
-                outcome = self.robot.run_trial(command, timeout_s=self.config.trial_timeout_s)
+                outcome = self.robot.run_trial(command, timeout_s=self.config.trial_timeout_limit_s,
+                                               require_link=True)
+            except LinkLostError as exc:
+                with self._lock:
+                    self._stamp_command(k, sent_at)
+                    self._abort_attempt(k, tid, "link_lost", exc.reason, exc.lost_at_unix_s)
+                if exc.sent:  # asked about once the link is back: it may have ended well
+                    self._settled.discard(tid)
+                continue
             except ServiceUnavailableError as exc:
                 last_error = str(exc)
                 log.warning("trial %s: %s", tid, exc)
                 with self._lock:
                     self._stamp_command(k, sent_at)
                 continue
-            with self._lock:
-                it_upd, t_upd = self._command_stamps(k, sent_at)
-                if isinstance(outcome, TrialState):
-                    self._set_trial(k, it_upd, not_run_reason=f"refused: {outcome.reason}",
-                                    **t_upd)
+            busy = outcome.running_trial_id if isinstance(outcome, TrialState) else None
+            if busy is not None:  # never final: a trial of ours (adopted) or another one runs
+                assert isinstance(outcome, TrialState)
+                last_error = f"refused: {outcome.reason}"
+                with self._lock:
+                    self._stamp_command(k, sent_at)
+                    own = busy == previous or busy in self._attempt_ids(k)
+                if own and busy not in self._trials_adopted:
+                    log.info("trial %s refused while our earlier trial %s runs: adopting it",
+                             tid, busy)
+                    with self._lock:
+                        self._abort_attempt(k, tid, "refused_busy", outcome.reason, None)
+                    self._adopt_running(k, busy, stop)
                 else:
-                    self._set_trial(k, it_upd, summary=outcome, **t_upd)
-                if self._on_event is not None:
-                    self._on_event("trial", self.record)
-                self._publish(f"gait {t.slot}: trial finished")
+                    log.warning("trial %s: %s; waiting for trial %s to end", tid,
+                                outcome.reason, busy)
+                    self._wait_trial_end(busy, stop)
+                continue
+            with self._lock:
+                self._store_outcome(k, outcome, sent_at)
                 walked = isinstance(outcome, TrialSummary) and outcome.walked
             if not walked:  # the possible answers changed: pre-solve for the new ones
                 self._request_presolve_plan()
             return
+
+    def _attempt_ids(self, k: int) -> set[str]:
+        """The trial ids of gait ``k``'s attempts on record (called with the lock held)."""
+        cur = self.record.current
+        assert cur is not None
+        t = cur.trials[k]
+        return {a.trial_id for a in t.aborted_attempts} | ({t.trial_id} if t.trial_id else set())
+
+    def _store_outcome(self, k: int, outcome: TrialSummary | TrialState,
+                       sent_at: float | None, trial_id: str | None = None) -> None:
+        """Store the final outcome of gait ``k``'s trial (called with the lock held)."""
+        it_upd, t_upd = ({}, {}) if sent_at is None else self._command_stamps(k, sent_at)
+        if trial_id is not None:
+            t_upd["trial_id"] = trial_id
+        if isinstance(outcome, TrialState):
+            t = self._set_trial(k, it_upd, not_run_reason=f"refused: {outcome.reason}", **t_upd)
+        else:
+            t = self._set_trial(k, it_upd, summary=outcome, **t_upd)
+        if self._on_event is not None:
+            self._on_event("trial", self.record)
+        self._publish(f"gait {t.slot}: trial finished")
+
+    def _abort_attempt(self, k: int, trial_id: str, kind: AbortKind, reason: str,
+                       lost_at: float | None) -> None:
+        """Record an attempt of gait ``k`` as aborted (called with the lock held; once per
+        trial id): not a data point, the gait is run again."""
+        cur = self.record.current
+        assert cur is not None
+        t = cur.trials[k]
+        if any(a.trial_id == trial_id for a in t.aborted_attempts):
+            return
+        entry = AbortedAttempt(trial_id=trial_id, kind=kind, reason=clip_reason(reason),
+                               lost_at_unix_s=lost_at, aborted_at_unix_s=self.clock())
+        t = self._set_trial(k, aborted_attempts=[*t.aborted_attempts, entry])
+        log.warning("experiment %s: trial %s of gait %s aborted (%s): %s; the gait is run "
+                    "again", self.experiment_id, trial_id, t.slot, kind, reason)
+        if self._on_event is not None:
+            self._on_event("aborted", self.record)
+        self._publish(f"gait {t.slot}: trial {trial_id} aborted ({reason}); run again once "
+                      "the bridge and the robot are alive")
+
+    def _wait_for_link(self, stop: threading.Event) -> None:
+        """Wait until the bridge's and the robot's tokens are present (or ``stop``).
+
+        Raises:
+            ServiceUnavailableError: still down after the trial timeout.
+        """
+        deadline = time.monotonic() + self.config.trial_timeout_limit_s
+        told = False
+        while not stop.is_set():
+            problem = self.robot.wait_link(timeout_s=0.5)
+            if not problem:
+                return
+            if not told:
+                told = True
+                log.warning("experiment %s: waiting for the robot link: %s",
+                            self.experiment_id, problem)
+                with self._lock:
+                    self._publish(f"waiting for the robot link: {problem}")
+            if time.monotonic() > deadline:
+                raise ServiceUnavailableError(
+                    f"experiment {self.experiment_id}: the robot link is down for "
+                    f"{self.config.trial_timeout_limit_s:g} s ({problem}). Fix: start the robot "
+                    "bridge, the robot and the zenoh router (gaitpref bridge, gaitpref "
+                    "sim-robot), then run the service again: it resumes with this trial")
+
+    def _settle(self, k: int, trial_id: str, stop: threading.Event) -> None:
+        """Settle the attempt ``trial_id`` of gait ``k`` left without an outcome (by an
+        earlier process, a lost link or no answer): adopt its summary or the running trial,
+        or record it aborted."""
+        self._settled.add(trial_id)
+        self._wait_for_link(stop)
+        if stop.is_set():
+            return
+        self.robot.adopt(trial_id)  # before asking: a summary sent meanwhile is kept
+        reply = self.robot.query_trial(trial_id)
+        with self._lock:
+            cur = self.record.current
+            assert cur is not None
+            t = cur.trials[k]
+            link_lost = any(a.trial_id == trial_id and a.kind == "link_lost"
+                            for a in t.aborted_attempts)
+        if reply is None:
+            log.warning("trial %s: the bridge did not answer trial/query", trial_id)
+            with self._lock:
+                self._abort_attempt(k, trial_id, "unknown_to_bridge",
+                                    "the bridge did not answer trial/query", None)
+        elif reply.status == "finished":
+            assert reply.summary is not None
+            if link_lost and not reply.summary.walked:
+                return  # stopped with the link (watchdog, supervision), recorded: run again
+            log.info("trial %s finished meanwhile: its summary is adopted", trial_id)
+            with self._lock:
+                self._store_outcome(k, reply.summary, None, trial_id=trial_id)
+        elif reply.status == "running" and reply.started:
+            log.info("trial %s still runs: adopted, waiting for its summary", trial_id)
+            self._adopt_running(k, trial_id, stop)
+        elif reply.status == "running":
+            with self._lock:
+                self._abort_attempt(k, trial_id, "never_started",
+                                    f"accepted by the bridge ({reply.state}) but never started "
+                                    "(the service stopped first): sent again", None)
+        elif not link_lost:
+            with self._lock:
+                self._abort_attempt(k, trial_id, "unknown_to_bridge",
+                                    "the bridge does not know it (never received, or the bridge "
+                                    "restarted): sent again", None)
+
+    def _adopt_running(self, k: int, trial_id: str, stop: threading.Event) -> None:
+        """Wait for the summary of our running trial ``trial_id`` and store it as gait ``k``'s
+        outcome (once per trial id; a lost link records it aborted)."""
+        self._trials_adopted.add(trial_id)
+        self._settled.add(trial_id)
+        self.robot.adopt(trial_id)
+        try:
+            summary = self.robot.wait_summary(
+                trial_id, self.config.trial_timeout_limit_s, require_link=True)
+        except LinkLostError as exc:
+            with self._lock:
+                self._abort_attempt(k, trial_id, "link_lost", exc.reason, exc.lost_at_unix_s)
+            return
+        except ServiceUnavailableError as exc:
+            log.warning("adopted trial %s: %s", trial_id, exc)
+            return
+        with self._lock:
+            self._store_outcome(k, summary, None, trial_id=trial_id)
+        if not summary.walked:
+            self._request_presolve_plan()
+
+    def _wait_trial_end(self, trial_id: str, stop: threading.Event) -> None:
+        """Wait (at most the trial timeout) until the bridge no longer runs ``trial_id``."""
+        deadline = time.monotonic() + self.config.trial_timeout_limit_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            reply = self.robot.query_trial(trial_id)
+            if reply is None or reply.status != "running":
+                return
+            stop.wait(0.5)
 
     def _command_stamps(self, k: int, sent_at: float) -> tuple[dict[str, Any], dict[str, Any]]:
         """Updates of the iteration and of trial ``k`` for a command handed over at

@@ -49,7 +49,9 @@ class ExperimentSettings(BaseSettings):
     trial_steps: Annotated[int, Field(ge=1)] = 10
     max_iterations: Annotated[int, Field(ge=1)] | None = None
     solve_timeout_s: Annotated[float, Field(gt=0)] = 600.0
-    trial_timeout_s: Annotated[float, Field(gt=0)] = 300.0
+    #: None = a few times the longest trial (``ExperimentConfig.trial_timeout_limit_s``: 60 s
+    #: for 10 steps); a lost link aborts a trial at once whatever this is.
+    trial_timeout_s: Annotated[float, Field(gt=0)] | None = None
     #: Pre-solve the next batch of every possible answer (see ExperimentConfig.presolve_next).
     presolve_next: bool = True
     #: Operator override: also run gaits that failed their certificate (or have none); needs

@@ -219,6 +219,18 @@ class ExperimentState(BaseModel):
 # ---- storage ----------------------------------------------------------------------------------
 
 
+#: The longest step a solved gait takes [s] (the solver's ``SolverOptions.step_time_bounds_s``
+#: upper bound).
+MAX_STEP_TIME_S = 1.4
+#: From the gait command to the first step [s]: load, ``accepted``, ``start`` (the bridge's
+#: ``start_timeout_s`` for the first telemetry frame is 2 s).
+TRIAL_STARTUP_S = 2.0
+#: The default trial timeout is this many times the longest trial ...
+TRIAL_TIMEOUT_FACTOR = 3.0
+#: ... and at least this [s] (a loaded machine runs the simulator slower than real time).
+MIN_TRIAL_TIMEOUT_S = 60.0
+
+
 class ExperimentConfig(BaseModel):
     """How an experiment runs (stored with it; a resumed service keeps it)."""
 
@@ -235,8 +247,10 @@ class ExperimentConfig(BaseModel):
     max_iterations: Annotated[int, Field(ge=1)] | None = None
     #: Longest wait for one batch of solves [s]; unfinished solves count as failed.
     solve_timeout_s: Annotated[float, Field(gt=0)] = 600.0
-    #: Longest wait for one trial's summary [s].
-    trial_timeout_s: Annotated[float, Field(gt=0)] = 300.0
+    #: Longest wait for one trial's summary [s]; None = :attr:`trial_timeout_limit_s`, a few
+    #: times the longest such trial. Only a hung bridge or robot ever waits it out: a lost
+    #: link (their liveliness tokens gone) aborts the trial at once, and it is retried.
+    trial_timeout_s: Annotated[float, Field(gt=0)] | None = None
     #: Attempts of a trial whose bridge does not answer before it counts as not run.
     trial_attempts: Annotated[int, Field(ge=1, le=10)] = 3
     #: Pre-solve the learner's next batch of every possible answer (each single winner and "no
@@ -252,6 +266,17 @@ class ExperimentConfig(BaseModel):
     #: Who allowed uncertified gaits (an operator's name), required with the override.
     uncertified_override_by: Annotated[str, Field(min_length=1, max_length=128)] | None = None
 
+    @property
+    def trial_timeout_limit_s(self) -> float:
+        """The trial timeout in force [s]: ``trial_timeout_s``, or by default
+        ``max(MIN_TRIAL_TIMEOUT_S, TRIAL_TIMEOUT_FACTOR * (trial_steps * MAX_STEP_TIME_S +
+        TRIAL_STARTUP_S))``: 60 s for the default 10 steps (whose longest trial, 10 steps of
+        1.4 s and 2 s to load and start, takes 16 s; 5 to 7 s is typical)."""
+        if self.trial_timeout_s is not None:
+            return self.trial_timeout_s
+        longest_s = self.trial_steps * MAX_STEP_TIME_S + TRIAL_STARTUP_S
+        return max(MIN_TRIAL_TIMEOUT_S, TRIAL_TIMEOUT_FACTOR * longest_s)
+
     @model_validator(mode="after")
     def _override_is_signed(self) -> ExperimentConfig:
         if self.allow_uncertified_gaits and not self.uncertified_override_by:
@@ -264,6 +289,27 @@ class ExperimentConfig(BaseModel):
 
 SolveStatus = Literal["pending", "solved", "failed"]
 IterationPhase = Literal["solving", "running", "awaiting_preference", "told"]
+
+
+AbortKind = Literal["link_lost", "never_started", "unknown_to_bridge", "refused_busy"]
+
+
+class AbortedAttempt(BaseModel):
+    """One attempt of a trial given up (not a data point: the gait is run again)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    trial_id: str
+    #: ``link_lost``: the bridge's or robot's liveliness token disappeared while it ran;
+    #: ``never_started``: a restarted service found it accepted but not started;
+    #: ``unknown_to_bridge``: a restarted service found the bridge does not know it;
+    #: ``refused_busy``: refused while the service's own earlier attempt ran (adopted instead).
+    kind: AbortKind
+    reason: Reason
+    #: When the loss was seen (``link_lost``) [s since the epoch].
+    lost_at_unix_s: float | None = None
+    #: When the abort was stored [s since the epoch].
+    aborted_at_unix_s: float
 
 
 class TrialRecord(BaseModel):
@@ -301,6 +347,10 @@ class TrialRecord(BaseModel):
     #: When this gait's command was handed to the robot client (first attempt) [s since the
     #: epoch].
     command_at_unix_s: float | None = None
+    #: Attempts given up and retried (the link lost mid-trial, a trial left by a restarted
+    #: service that the bridge never started or does not know), oldest first; each with why.
+    #: ``trial_id`` is the attempt in flight or the last one run.
+    aborted_attempts: list[AbortedAttempt] = Field(default_factory=list)
 
     @property
     def trial_done(self) -> bool:

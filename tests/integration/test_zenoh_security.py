@@ -382,6 +382,10 @@ def test_a_trial_runs_through_the_locked_down_router(tmp_path: Path) -> None:
         # an operator cannot drive the robot: its gait is dropped by the router, never refused
         alice = stack.enter_context(RobotClient(
             stack.enter_context(open_session(r.client("operator-alice"))), ROBOT))
+        # trial/query is the learner's: it gets the summary, an operator gets no answer
+        got = learner.query_trial("sec-1")
+        assert got is not None and got.status == "finished" and got.summary == summary
+        assert alice.query_trial("sec-1", timeout_s=1.0) is None
         alice.send_gait(command_from_released(a_star, trial_id="sec-alice", n_steps=3))
         time.sleep(1.0)
         assert not any(s.trial_id == "sec-alice" for s in learner.states)
