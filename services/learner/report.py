@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import html
 import itertools
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,7 @@ from shared.action_space import ActionSpace
 from shared.errors import InputError
 from shared.robot_model import JOINT_NAMES
 from shared.schemas.experiment import ExperimentRecord, TrialRecord
+from shared.schemas.gait import TIMEOUT_STATUSES
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -68,7 +70,8 @@ _EMPTY_CELL = "0.93"
 _OUTCOMES: dict[str, dict[str, Any]] = {
     "walked": dict(marker="o", color="#2a9d4b", label="walked"),
     "fell": dict(marker="v", color="#e07b00", label="fell / aborted"),
-    "solve_failed": dict(marker="X", color="#c0262d", label="solve failed"),
+    "solve_failed": dict(marker="X", color="#c0262d", label="solve failed / uncertified"),
+    "solve_timed_out": dict(marker="P", color="#8c6bb1", label="solve timed out (no evidence)"),
     "not_run": dict(marker="s", color="0.55", label="not run (refused, no answer)"),
 }
 
@@ -106,10 +109,17 @@ def axis_label(space: ActionSpace, dim: int) -> str:
     return f"{_SHORT.get(p.name, p.name)} [{p.unit}]"
 
 
+_TIMED_OUT_MESSAGE = re.compile(r"^(pre-solve |solve )?timed out:")
+
+
 def trial_outcome(t: TrialRecord) -> str:
-    """``walked``, ``fell``, ``solve_failed``, ``not_run`` (the keys of the feasibility map) or
-    ``pending`` (still solving or running)."""
+    """``walked``, ``fell``, ``solve_failed``, ``solve_timed_out`` (for lack of time: IPOPT's
+    wall-time limit, Celery's time limit, the batch's wait; no evidence against the action),
+    ``not_run`` (the keys of the feasibility map) or ``pending`` (still solving or running)."""
     if t.solve_status == "failed":
+        status = t.solve_message.split(":", 1)[0]
+        if status in TIMEOUT_STATUSES or _TIMED_OUT_MESSAGE.match(t.solve_message):
+            return "solve_timed_out"
         return "solve_failed"
     if t.summary is not None:
         return "walked" if t.summary.walked else "fell"
@@ -342,8 +352,9 @@ def _phase_figure(record: ExperimentRecord, telemetry: Mapping[str, RecordedTele
                     ax.set_title(name, fontsize=11)
                 continue
             rec = gait.telemetry
-            for idx, side, color in ((left, "left", "#1f77b4"), (right, "right", "#d62728")):
-                ax.plot(*_open_at_impacts(rec, idx), color=color, lw=1.0, alpha=0.85,
+            for idx, side, color, ls in ((left, "left", "#1f77b4", "-"),
+                                         (right, "right", "#d62728", "--")):
+                ax.plot(*_open_at_impacts(rec, idx), color=color, lw=1.0, alpha=0.85, ls=ls,
                         label=f"{side} {joint}")
                 ax.plot(rec.q[0, idx], rec.v[0, idx], "o", color=color, ms=4)
             ax.set_xlabel(f"{joint} angle q [rad]", fontsize=9)
@@ -437,7 +448,7 @@ def _trials_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
             has_m = True
             ax_m.plot(x, t.mcot_planned, "D", mfc="none", mec="0.45", ms=6)
         kind = trial_outcome(t)
-        if kind in ("solve_failed", "not_run"):
+        if kind in ("solve_failed", "solve_timed_out", "not_run"):
             style = _OUTCOMES[kind]
             for ax in (ax_v, ax_m):
                 ax.axvline(x, color=style["color"], alpha=0.6, lw=1.0, ls=":")
@@ -450,7 +461,7 @@ def _trials_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
               Line2D([], [], ls="", marker="v", color="#e07b00", label="measured (fell)"),
               *(Line2D([], [], ls=":", marker=_OUTCOMES[k]["marker"],
                        color=_OUTCOMES[k]["color"], label=_OUTCOMES[k]["label"])
-                for k in ("solve_failed", "not_run"))]
+                for k in ("solve_failed", "solve_timed_out", "not_run"))]
     fig.legend(handles=[Line2D([], [], ls="", marker="o", mfc="none", mec="0.45",
                                label="velocity commanded (action)"),
                         Line2D([], [], ls="", marker="D", mfc="none", mec="0.45",
@@ -482,29 +493,38 @@ def _feasibility_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
     by_kind: dict[str, list[list[float]]] = {k: [] for k in _OUTCOMES}
     for t in trials:
         by_kind[trial_outcome(t)].append(t.action)
-    n_failed = sum(len(by_kind[k]) for k in ("fell", "solve_failed", "not_run"))
+    n_failed = sum(len(v) for k, v in by_kind.items() if k != "walked")
     pairs = _pairs(space)
     rows, cols = _grid_layout(len(pairs))
     fig = _figure(3.0 * cols + 0.4, 2.7 * rows + 1.0)
     axes = fig.subplots(rows, cols, squeeze=False)
-    fig.suptitle(f"Feasibility of the executed actions: {n_failed} of {len(trials)} failed "
-                 f"(solve failures, falls, not run), over pairs of dimensions", fontsize=12)
+    fig.suptitle(f"Feasibility of the executed actions: {n_failed} of {len(trials)} gaits did "
+                 "not walk (solve failures, time-outs, falls, not run), over pairs of "
+                 "dimensions", fontsize=12)
     if not trials:
         for ax in axes.flat:
             ax.set_visible(False)
         _say(fig.add_subplot(111), "No trial finished yet: no action to place.")
         return fig
-    # a small fixed offset per outcome keeps coincident projections of different kinds apart
-    offsets = {"walked": (0.0, 0.0), "fell": (0.18, 0.18), "solve_failed": (-0.18, 0.18),
-               "not_run": (0.18, -0.18)}
+    # a small fixed offset per outcome keeps projections of different outcomes on one grid
+    # point apart (a point alone stays on the grid)
+    offsets = {"walked": (0.0, 0.0), "fell": (0.2, 0.2), "solve_failed": (-0.2, 0.2),
+               "solve_timed_out": (-0.2, -0.2), "not_run": (0.2, -0.2)}
+    grid = space.discretization
     for ax, (i, j) in zip(axes.flat, pairs, strict=False):
         pi, pj = space.parameters[i], space.parameters[j]
+        cells = {kind: {tuple(np.round(np.asarray(a)[[i, j]] / grid[[i, j]]).astype(int))
+                        for a in acts} for kind, acts in by_kind.items()}
         for kind, style in _OUTCOMES.items():
             pts = np.array(by_kind[kind], dtype=float).reshape(-1, space.dim)
             if not pts.size:
                 continue
+            others = set().union(*(c for k, c in cells.items() if k != kind))
+            shared = np.array([tuple(np.round(p[[i, j]] / grid[[i, j]]).astype(int)) in others
+                               for p in pts])
             dx, dy = offsets[kind]
-            ax.scatter(pts[:, i] + dx * pi.discretization, pts[:, j] + dy * pj.discretization,
+            ax.scatter(pts[:, i] + shared * dx * pi.discretization,
+                       pts[:, j] + shared * dy * pj.discretization,
                        marker=style["marker"], c=style["color"], s=36, alpha=0.8,
                        edgecolors="white", linewidths=0.4,
                        label=f"{style['label']} ({len(pts)})")
@@ -569,9 +589,11 @@ def _figures(record: ExperimentRecord, n_telemetry: int) -> tuple[ReportFigure, 
                      "Measured by the bridge from each trial's telemetry (filled) against what "
                      "was commanded or planned (hollow)."),
         ReportFigure("feasibility.png", "Feasibility map of the executed actions",
-                     "Every executed action by outcome: the failed ones (solve failures, falls, "
-                     "gaits not run) against those that walked. Coincident points of different "
-                     "outcomes are offset by a fifth of a grid step."),
+                     "Every executed action by outcome: the failed ones (solve failures and "
+                     "uncertified gaits, falls, gaits not run) against those that walked; a "
+                     "solve that ran out of time is shown apart (no evidence against its "
+                     "action). Points of different outcomes on one grid point are offset by a "
+                     "fifth of a grid step."),
     )
 
 

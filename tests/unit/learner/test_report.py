@@ -156,17 +156,22 @@ def test_failed_solves_and_falls_are_on_the_feasibility_map(
                  "summary": None, "trial_id": None},
         (1, 0): {"summary": fell},
         (2, 1): {"not_run_reason": "refused: model id", "summary": None},
+        (3, 0): {"solve_status": "failed", "summary": None,
+                 "solve_message": "Maximum_WallTime_Exceeded: the solve's wall-time budget"},
+        (3, 1): {"solve_status": "failed", "summary": None,
+                 "solve_message": "timed out: FAILURE: TimeLimitExceeded"},
     })
     assert [trial_outcome(t) for t in variant.iterations[0].trials] == ["walked",
                                                                         "solve_failed"]
+    assert [trial_outcome(t) for t in variant.iterations[3].trials] == ["solve_timed_out"] * 2
     figs = draw_figures(variant)
     text = _texts(figs["feasibility.png"])
-    assert "3 of 10 failed" in text
-    for label in ("walked (7)", "fell / aborted (1)", "solve failed (1)",
-                  "not run (refused, no answer) (1)"):
+    assert "5 of 10 gaits did not walk" in text
+    for label in ("walked (5)", "fell / aborted (1)", "solve failed / uncertified (1)",
+                  "solve timed out (no evidence) (2)", "not run (refused, no answer) (1)"):
         assert label in text
     # the failed solve is marked on the trials' figure too
-    assert "solve failed" in _texts(figs["mcot_velocity.png"])
+    assert "solve failed / uncertified" in _texts(figs["mcot_velocity.png"])
 
 
 def test_panels_without_data_say_so(
