@@ -490,3 +490,85 @@ def test_an_operator_override_sends_it_and_is_logged_and_recorded(
 def test_the_override_must_name_the_operator() -> None:
     with pytest.raises(ValueError, match="uncertified_override_by"):
         ExperimentConfig(allow_uncertified_gaits=True)
+
+
+# ---- trials across restarts, the trial timeout ------------------------------------------------
+
+
+def test_a_trial_left_that_the_bridge_does_not_know_is_recorded_and_sent_again(
+    store: ExperimentStore, redis_server: str, walking_robot: RobotClient,
+) -> None:
+    """A restarted service asks the bridge about the trial its record left in flight (one the
+    bridge never received here): recorded as an aborted attempt with the reason, the gait sent
+    again under a new trial id; the other gait runs once."""
+    config = ExperimentConfig(trial_steps=4, allow_uncertified_gaits=True,
+                              uncertified_override_by="operator-h", presolve_next=False)
+    svc = ExperimentService(
+        experiment_id="ghost", store=store, solver=_uncertified_solver(redis_server),
+        robot=walking_robot, config=config,
+    )
+    svc.open()
+    ghost = "ghost-i0-A-a0-0123456789abcdef"
+    with svc._lock:
+        svc._propose()
+        svc._set_trial(0, trial_id=ghost, trial_attempts=1)  # sent by a killed service
+    svc.advance()
+    stored = store.load("ghost")
+    assert stored is not None
+    a, b = stored.iterations[0].trials
+    assert [(x.trial_id, x.kind) for x in a.aborted_attempts] == [(ghost, "unknown_to_bridge")]
+    assert "does not know it" in a.aborted_attempts[0].reason
+    assert a.summary is not None and a.walked and a.trial_id != ghost and a.trial_attempts == 2
+    assert a.summary.trial_id == a.trial_id
+    assert b.aborted_attempts == [] and b.trial_attempts == 1 and b.walked
+    assert stored.iterations[0].phase == "awaiting_preference"
+
+
+def test_the_trial_timeout_default_is_a_few_times_the_longest_trial() -> None:
+    # 10 steps of at most 1.4 s and 2 s to start: 16 s, three times 48 s, at least 60 s
+    assert ExperimentConfig().trial_timeout_s is None
+    assert ExperimentConfig().trial_timeout_limit_s == 60.0
+    assert ExperimentConfig(trial_steps=100).trial_timeout_limit_s == pytest.approx(426.0)
+    assert ExperimentConfig(trial_timeout_s=30.0).trial_timeout_limit_s == 30.0
+    with pytest.raises(ValueError, match="trial_timeout_s"):
+        ExperimentConfig(trial_timeout_s=0.0)
+
+
+@pytest.mark.parametrize("left_as", ["finished", "accepted"])
+def test_a_trial_left_finished_is_adopted_and_one_never_started_sent_again(
+    store: ExperimentStore, redis_server: str, walking_robot: RobotClient, left_as: str,
+) -> None:
+    """The trial a killed service left: finished at the bridge (its summary is adopted, the gait
+    does not walk again) or accepted but never started (recorded, sent again)."""
+    from services.robot_bridge.gaits import command_from_released
+    from shared import released_gaits
+
+    eid = f"left-{left_as}"
+    config = ExperimentConfig(trial_steps=4, allow_uncertified_gaits=True,
+                              uncertified_override_by="operator-h", presolve_next=False)
+    svc = ExperimentService(experiment_id=eid, store=store,
+                            solver=_uncertified_solver(redis_server), robot=walking_robot,
+                            config=config)
+    svc.open()
+    left = f"{eid}-i0-A-a0-0123456789abcdef"
+    cmd = command_from_released(released_gaits.entry("amber_p", 19), trial_id=left, n_steps=4)
+    if left_as == "finished":
+        walked = walking_robot.run_trial(cmd, timeout_s=60.0)
+        assert isinstance(walked, TrialSummary) and walked.walked
+    else:
+        walking_robot.send_gait(cmd)
+        walking_robot.wait_state(left, "accepted")
+    with svc._lock:
+        svc._propose()
+        svc._set_trial(0, trial_id=left, trial_attempts=1)
+    svc.advance()
+    stored = store.load(eid)
+    assert stored is not None
+    a = stored.iterations[0].trials[0]
+    assert a.summary is not None and a.walked
+    if left_as == "finished":
+        assert a.summary == walked and a.trial_id == left and a.trial_attempts == 1
+        assert a.aborted_attempts == []
+    else:
+        assert [(x.trial_id, x.kind) for x in a.aborted_attempts] == [(left, "never_started")]
+        assert a.trial_id != left and a.summary.trial_id == a.trial_id
