@@ -30,6 +30,7 @@ from shared.schemas.experiment import (
     ExperimentState,
     Preference,
     PreferenceAck,
+    PreferencePair,
     SlotState,
 )
 
@@ -80,7 +81,8 @@ def test_a_key_with_nothing_to_send_says_why() -> None:
 
 
 def test_acks_and_rejections_read_as_one_line() -> None:
-    pref = Preference(experiment_id="e1", iteration=2, pairs=[{"winner": "B", "loser": "A"}])
+    pref = Preference(experiment_id="e1", iteration=2,
+                      pairs=[PreferencePair(winner="B", loser="A")])
     ok = PreferenceAck(experiment_id="e1", message_id=pref.message_id, iteration=2,
                        accepted=True, a_star=ACTION, t_unix_s=1.0)
     assert describe_ack(ok, pref) == (
@@ -127,8 +129,9 @@ def test_the_strip_keeps_one_point_per_batch_of_the_last_trial() -> None:
         u = np.zeros((n, 4), dtype=np.float32)
         u[:, 2] = -7.0
         z = np.zeros(n, dtype=np.float32)
-        return TelemetryBatch(trial_id=tid, seq0=0, t_s=np.arange(n) * 1e-3, q=q, v=q,
-                              u_nm=u, tau=z, belt_mps=z, push_n=z,
+        t = np.arange(n, dtype=np.float64) * 1e-3
+        return TelemetryBatch(trial_id=tid, seq0=0, t_s=t, q=q, v=q, u_nm=u, tau=z,
+                              belt_mps=z, push_n=z,
                               stance=np.zeros(n, np.uint8), events=np.zeros(n, np.uint8))
 
     strip = TelemetryStrip()
@@ -191,3 +194,14 @@ def test_the_app_sends_a_key_press_and_shows_the_ack() -> None:
     lines = "\n".join(model.feedback)
     assert "ack: iteration 2: B>A accepted." in lines
     assert "EMERGENCY STOP sent on gaitpref/robots/r1/estop" in lines
+
+
+def test_the_certificate_column_reads_the_verdict_when_the_state_carries_it() -> None:
+    from types import SimpleNamespace
+
+    from services.learner.console import _certificate
+
+    assert _certificate(state().slots[0]) == "-"  # today's SlotState carries no certificate
+    assert _certificate(SimpleNamespace(certified=True)) == "passed"  # type: ignore[arg-type]
+    failed = SimpleNamespace(certified=False, certificate_failures=["min_normal_force_n: 2 N"])
+    assert _certificate(failed) == "FAILED: min_normal_force_n: 2 N"  # type: ignore[arg-type]
