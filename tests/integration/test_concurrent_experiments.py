@@ -13,7 +13,8 @@ three operators, each its own zenoh session.
   publish there): no ack, nothing in that experiment's record or log;
 * an answer for another experiment sent on the operator's own key is rejected by its own
   experiment (``experiment_id``), with the reason, and recorded in no other experiment;
-* ``gaitpref experiment export`` of one holds its own answers, every trial and every solved
+* ``gaitpref experiment status`` shows each finished with its own operator and robot, and
+  ``gaitpref experiment export`` of one holds its own answers, every trial and every solved
   gait (read from the workers' gait cache), and the posterior.
 """
 
@@ -154,7 +155,8 @@ def answer_for(rec: ExperimentRecord, operator: str) -> Preference:
 
 
 def test_three_experiments_progress_and_keep_their_answers_apart(
-    redis_server: str, worker: Any, network: tuple[Network, list[str]], tmp_path: Path
+    redis_server: str, worker: Any, network: tuple[Network, list[str]], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     net, eids = network
     rs = RedisSettings(url=redis_server)
@@ -229,9 +231,23 @@ def test_three_experiments_progress_and_keep_their_answers_apart(
             assert (mid in text) == (eid == a and mid.startswith("wrong-")), (eid, mid)
         for mid in others:
             assert mid not in text
-    # the export of one: its own answers and trials, and the solved gaits from the real cache
+    # the status of each, as the operators' CLI shows it
+    import json
+
     from services.local.cli import main
     from shared.schemas.export import ExperimentExport
+
+    capsys.readouterr()
+    assert main(["experiment", "status", *eids, "--redis", redis_server, "--json"]) == 0
+    status = {s["experiment_id"]: s for s in json.loads(capsys.readouterr().out)}
+    for eid in eids:
+        assert status[eid]["status"] == "finished" and status[eid]["iterations_done"] == 2
+        assert status[eid]["operators"] == [ops[eid]]
+        assert status[eid]["robot_id"] == f"robot-{eid}"
+    assert main(["experiment", "list", "--redis", redis_server]) == 0
+    listed = capsys.readouterr().out
+    assert all(f"{eid}: finished, 2/2 iterations told" in listed for eid in eids)
+    # the export of one: its own answers and trials, and the solved gaits from the real cache
 
     out = tmp_path / "a.json"
     assert main(["experiment", "export", a, "--redis", redis_server, "--cache-redis",
