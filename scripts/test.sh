@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # The project's whole test run on a fresh machine: virtual env, installs, lint, types, tests.
 # Integration tests start their own redis-server on a free loopback port (bootstrap.sh installs
-# it if missing) and make their TLS certificates with openssl (installed here if missing).
+# it if missing) and make their TLS certificates with openssl; the operator console's test drives
+# it under tmux (both installed here if missing).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/bootstrap.sh
-bash scripts/apt-install.sh openssl:openssl
+bash scripts/apt-install.sh openssl:openssl tmux:tmux
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 venv="${GAITPREF_VENV:-$root/.venv}"
 "$venv/bin/ruff" check shared services tests benchmarks
