@@ -137,7 +137,11 @@ services:
       GAITPREF_CONCURRENCY:
       # the solve time chain (services/optimizer_worker/settings.py), for slow or busy hosts
       GAITPREF_SOLVE_TIME_LIMIT_S:
+      # the largest slowdown (wall / CPU time) at which a solve keeps its whole budget
+      GAITPREF_MAX_SLOWDOWN:
       GAITPREF_VISIBILITY_TIMEOUT_S:
+      # a killed worker's tasks are re-queued once its lease lapsed (redelivery time)
+      GAITPREF_LEASE_TTL_S:
       GAITPREF_RECOVERY_BUDGET_S:
     stop_grace_period: 60s
     depends_on:

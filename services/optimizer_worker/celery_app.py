@@ -183,9 +183,11 @@ class Lease:
     """A worker instance's lease, its record of the messages it received, and the re-queueing
     of the unacknowledged messages of expired leases (a thread of the main process).
 
-    Every ``period_s``: renew the lease (TTL ``ttl_s``), then :meth:`reap`. The instance id is
-    the node name, pid and a random suffix: a worker restarted under the same node name (a
-    container) does not revive the lease of its dead predecessor.
+    Every ``period_s``: renew the lease (TTL ``ttl_s``), then :meth:`reap` -- but only once
+    its own renewals have succeeded for ``ttl_s`` on end (at start-up and after the broker was
+    away, the other workers' leases may have lapsed only because they could not renew them
+    either). The instance id is the node name, pid and a random suffix: a worker restarted
+    under the same node name (a container) does not revive the lease of its dead predecessor.
 
     Args:
         client: a redis-py client of the broker database.
@@ -199,8 +201,13 @@ class Lease:
 
     def __init__(self, client: Any, node: str, *, unacked_index_key: str,
                  restore: Callable[[str], None], ttl_s: float, period_s: float,
-                 held_ttl_s: float) -> None:
+                 held_ttl_s: float, clock: Callable[[], float] = time.monotonic) -> None:
         self.client = client
+        self._clock = clock
+        self.ttl_s = ttl_s
+        #: ``clock()`` of the first of the unbroken run of successful renewals (None: the last
+        #: one failed).
+        self._renewed_since: float | None = None
         self.instance = f"{node}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.key = lease_key(self.instance)
         self.unacked_index_key = unacked_index_key
@@ -251,17 +258,30 @@ class Lease:
                 log.warning("re-queued message %s: its worker %s lost its lease", tag, holder)
         return restored
 
+    def tick(self) -> list[str]:
+        """One period: renew, then reap when renewals have held for ``ttl_s``; the delivery
+        tags re-queued."""
+        try:
+            self.renew()
+        except TRANSIENT_REDIS_ERRORS:
+            self._renewed_since = None
+            raise
+        now = self._clock()
+        if self._renewed_since is None:
+            self._renewed_since = now
+        if now - self._renewed_since < self.ttl_s:
+            return []
+        return self.reap()
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                self.renew()
-                self.reap()
+                self.tick()
             except TRANSIENT_REDIS_ERRORS as exc:  # the broker is away: retried next period
                 log.warning("lease %s not renewed / reaped: %s", self.key, exc)
             self._stop.wait(self.period_s)
 
     def start(self) -> Lease:
-        self.renew()
         self._thread.start()
         return self
 

@@ -132,6 +132,7 @@ def test_a_task_past_the_hard_time_limit_fails_clearly_and_the_worker_serves_on(
     t_limit = time.monotonic()
     assert out.result is None and out.error is not None
     assert "TimeLimitExceeded" in out.error, out.error
+    assert out.timed_out  # told apart from a genuine failure
     assert t_limit - t0 < 30
     nxt = submit_batch([ACTIONS[1]], app=app).results(timeout_s=60)[0]
     recovered = time.monotonic() - t_limit

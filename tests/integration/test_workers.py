@@ -155,7 +155,7 @@ def test_malformed_payload_is_rejected_once_naming_the_field(
         submit_batch([A_STAR, [0.44, 0.54, 0.076, -0.6, 0.9]], app=app)
 
 
-@pytest.mark.slow  # >= 24 s by design: kombu re-queues after the visibility timeout
+@pytest.mark.slow  # >= 10 s by design: the survivor re-queues once the victim's lease lapsed
 def test_sigkilled_worker_mid_solve_batch_completes_each_action_once(
     redis_factory: Callable[..., Any], worker_factory: Callable[..., Any]
 ) -> None:
@@ -194,8 +194,10 @@ def test_sigkilled_worker_mid_solve_batch_completes_each_action_once(
     assert [o.result.action for o in results if o.result] == actions
     rerun_at = survivor.received_at(killed_task)
     assert rerun_at is not None, "the killed worker's task never ran again"
-    # kombu restores it after the visibility timeout (24 s) at the next sweep (1 s).
+    # The survivor re-queues it once the victim's lease (10 s) lapsed, at its next sweep (2 s);
+    # the visibility timeout (120 s) is only the backstop.
     assert rerun_at - wall_kill < 30.0
+    assert "lost its lease" in survivor.log()
     assert time.monotonic() - t_kill < 90
     # Exactly one solve per action: the killed attempt never completed, its rerun did.
     assert solve_counts(cache, actions) == [1, 1, 1, 1]
@@ -258,7 +260,7 @@ def test_a_solve_past_the_hard_limit_ends_as_a_failed_result(
     redis_factory: Callable[..., Any], worker_factory: Callable[..., Any]
 ) -> None:
     url = redis_factory().url
-    # IPOPT's own max_wall_time comes from the hard limit: 50 ms stops any cold solve.
+    # The solve budget comes from the solve limit: 50 ms of CPU stops any cold solve.
     worker_factory(url, solver_options=OPTIONS, env={"GAITPREF_SOLVE_TIME_LIMIT_S": "0.05"})
     app = make_client_app(settings_for(url))
     t0 = time.monotonic()
@@ -267,6 +269,7 @@ def test_a_solve_past_the_hard_limit_ends_as_a_failed_result(
     assert out.error is None and out.result is not None
     assert not out.result.success
     assert "time" in out.result.status.lower(), out.result.status
+    assert out.result.timed_out and out.timed_out  # a time-out, not a verdict on the action
     cache = cache_for(url)
     key = cache.key(MODEL_ID, OPTIONS.options_hash(), A_STAR)
     assert cache.get(key) is None and cache.solve_count(key) == 1  # failures are not cached
