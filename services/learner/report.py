@@ -28,6 +28,7 @@ figures are 100 dpi with flat colours (each PNG well under 150 kB).
 
 from __future__ import annotations
 
+import datetime
 import html
 import itertools
 import re
@@ -71,7 +72,7 @@ _OUTCOMES: dict[str, dict[str, Any]] = {
     "walked": dict(marker="o", color="#2a9d4b", label="walked"),
     "fell": dict(marker="v", color="#e07b00", label="fell / aborted"),
     "solve_failed": dict(marker="X", color="#c0262d", label="solve failed / uncertified"),
-    "solve_timed_out": dict(marker="P", color="#8c6bb1", label="solve timed out (no evidence)"),
+    "solve_timed_out": dict(marker="P", color="#7b52ab", label="solve timed out (no evidence)"),
     "not_run": dict(marker="s", color="0.55", label="not run (refused, no answer)"),
 }
 
@@ -525,8 +526,10 @@ def _feasibility_figure(record: ExperimentRecord, space: ActionSpace) -> Figure:
             dx, dy = offsets[kind]
             ax.scatter(pts[:, i] + shared * dx * pi.discretization,
                        pts[:, j] + shared * dy * pj.discretization,
-                       marker=style["marker"], c=style["color"], s=36, alpha=0.8,
-                       edgecolors="white", linewidths=0.4,
+                       marker=style["marker"], c=style["color"], alpha=0.85,
+                       s=60 if style["marker"] in ("P", "X") else 36,
+                       edgecolors="none" if style["marker"] in ("P", "X") else "white",
+                       linewidths=0.4,
                        label=f"{style['label']} ({len(pts)})")
         ax.set_xlim(pi.lower - 0.5 * pi.discretization, pi.upper + 0.5 * pi.discretization)
         ax.set_ylim(pj.lower - 0.5 * pj.discretization, pj.upper + 0.5 * pj.discretization)
@@ -551,9 +554,11 @@ def _summary_rows(record: ExperimentRecord, post: _Posterior, space: ActionSpace
     counts = {k: sum(1 for t in trials if trial_outcome(t) == k) for k in (*_OUTCOMES,
                                                                           "pending")}
     labels = {**{k: v["label"] for k, v in _OUTCOMES.items()}, "pending": "still pending"}
+    updated = datetime.datetime.fromtimestamp(record.updated_at_unix_s, datetime.UTC)
     rows = [
         ("experiment", record.experiment_id),
-        ("status", f"{record.status}, {record.iterations_done} iterations told"),
+        ("status", f"{record.status}, {record.iterations_done} iterations told (record "
+                   f"revision {record.revision}, updated {updated:%Y-%m-%d %H:%M:%S} UTC)"),
         ("trials", ", ".join(f"{counts[k]} {labels[k]}" for k in labels
                              if counts[k] or k != "pending")),
         ("recorded telemetry", f"{n_telemetry} trials"),
