@@ -9,10 +9,24 @@ Utility families (on the action space of the paper, Table I):
 * ``gp_paper``: GP samples with the paper's lengthscales (raw units; random Fourier features).
 
 Metrics per iteration, averaged over seeds: normalized utility of ``a*`` (qEUBO-style) and mean
-normalized utility of the batch's actions (CoSpar-style). Also the wall time of ask()+tell().
+normalized utility of the batch's actions (CoSpar-style); how often ``a*`` changes and how often
+it is worse than two iterations before; the wall time (and CPU time) of ask()+tell().
 
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learning_bench.py [--quick] [--ablation]``.
-Writes PNG plots to ``benchmarks/out/`` and prints a table.
+Scenarios: ``--fail-rate`` makes proposed gaits fail at random (independently of the utility),
+told as ``--fail-as`` (``fell``: ``failed=``, the gait loses; ``solve_failed``: no comparison,
+feasibility map; ``timed_out``: no comparison); ``--tie-band`` makes the operator answer "no
+preference" when the perceived difference is within the band.
+
+Seeds: ``--seed-set report`` (the default) is the held-out set 1000-1009 of the README's
+figures, never tuned on; ``--seed-set tune`` is 0-19, the seeds every default was tuned on.
+Seed ``s`` draws the utility, the learner's seed and the operator's noise.
+
+``--botorch`` adds BoTorch's PairwiseGP + qEUBO (:mod:`benchmarks.botorch_peer`) as a peer on the
+same seeds, families, noise and failures, one comparison per iteration; it needs the ``bench``
+extra (a CPU build of torch first) and is imported only then.
+
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learning_bench.py [--quick] [--ablation]
+[--botorch]``. Writes PNG plots to ``benchmarks/out/`` and prints the tables.
 """
 
 from __future__ import annotations
@@ -79,17 +93,24 @@ def make_utility(family: str, space: ActionSpace, rng: np.random.Generator) -> U
     return Utility(family, fn, float(g.min()), float(g.max()))
 
 
+#: The default before issue 14 (Thompson self-sparring over 5 lines, a* follows the mean).
+PREVIOUS_DEFAULT = LearnerConfig(
+    name="previous_default", batch_rule="self_sparring", n_lines=5, best_switch_z=0.0
+)
+
+
 def method_configs(space: ActionSpace, ablation: bool) -> dict[str, LearnerConfig]:
     paper = LearnerConfig.paper(space)
     out = {
         "default": LearnerConfig(),
+        "previous_default": PREVIOUS_DEFAULT,
         "paper": paper,
         "linecospar_lag2": LearnerConfig.paper(space, line_anchor_lag=2, name="linecospar_lag2"),
         "random": LearnerConfig(acquisition="random", name="random"),
     }
     if ablation:
-        # the chain from the paper to the default, one change at a time ...
-        d = LearnerConfig()
+        # the chain from the paper to the previous default, one change at a time ...
+        d = PREVIOUS_DEFAULT
         fit = d.model_copy(
             update={"name": "A:paper+fit", "line_kind": "paper", "snap_to_grid": False,
                     "n_lines": 1, "thompson_temperature": 1.0}
@@ -98,16 +119,24 @@ def method_configs(space: ActionSpace, ablation: bool) -> dict[str, LearnerConfi
             update={"name": "B:A+iso_lines", "line_kind": "isotropic", "snap_to_grid": True}
         )
         multi = iso.model_copy(update={"name": "C:B+5_lines", "n_lines": 5})
-        # (C + thompson_temperature 0.2 = the default)
-        # ... and alternatives measured on top of the default but not adopted
+        # (C + thompson_temperature 0.2 = the previous default) ... then to the default
+        eubo = d.model_copy(update={"name": "D:prev+eubo", "batch_rule": "eubo"})
+        more = eubo.model_copy(update={"name": "E:D+10_lines", "n_lines": 10})
+        # (E + best_switch_z = the default)
+        # ... and alternatives measured but not adopted
+        n = LearnerConfig()
         alts = [
             d.model_copy(update={"name": "alt:lcb_best", "best_rule": "lcb"}),
             d.model_copy(update={"name": "alt:probable", "best_rule": "probable"}),
             d.model_copy(update={"name": "alt:incumbent", "batch_rule": "incumbent"}),
             d.model_copy(update={"name": "alt:grad_line", "gradient_line": True}),
             d.model_copy(update={"name": "alt:50_random", "n_random_candidates": 50}),
+            n.model_copy(update={"name": "alt:paper_ls_prior", "lengthscale_prior": "paper"}),
+            n.model_copy(update={"name": "alt:ties_split", "tie_weight": 1.0}),
+            n.model_copy(update={"name": "alt:ties_davidson", "tie_weight": 1.0,
+                                 "tie_model": "davidson"}),
         ]
-        out.update({c.name: c for c in (fit, iso, multi, *alts)})
+        out.update({c.name: c for c in (fit, iso, multi, eubo, more, *alts)})
     return out
 
 
@@ -141,6 +170,7 @@ class Run:
     changed: FloatArray  # a* differs from the previous iteration's
     worse2: FloatArray  # U(a*_i) < U(a*_{i-2}) (nan for i < 2)
     ties: float = 0.0  # fraction of answers that were "no preference"
+    cpu: FloatArray | None = None  # ask + tell CPU time of this process [s] (load-independent)
 
 
 def _stability(best_actions: list[FloatArray], best_u: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -190,12 +220,13 @@ def run_one(
     best_u = np.empty(iters)
     samp_u = np.empty(iters)
     times = np.empty(iters)
+    cpu = np.empty(iters)
     best_actions: list[FloatArray] = []
     n_ties = 0
     for i in range(iters):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         batch = learner.ask()
-        t1 = time.perf_counter()
+        c1, t1 = time.process_time(), time.perf_counter()
         u = util(np.asarray(batch))
         fails = [k for k in range(len(batch)) if fail_rng.random() < sc.fail_rate]
         if i == 0:
@@ -209,16 +240,17 @@ def run_one(
             kw[key[sc.fail_as]] = fails
             if ties is None and not prefs:
                 ties = []
-        t2 = time.perf_counter()
+        c2, t2 = time.process_time(), time.perf_counter()
         learner.tell(prefs, ties=ties, **kw)
-        t3 = time.perf_counter()
+        c3, t3 = time.process_time(), time.perf_counter()
         times[i] = (t1 - t0) + (t3 - t2)
+        cpu[i] = (c1 - c0) + (c3 - c2)
         samp_u[i] = float(np.mean(u))
         best = learner.best()
         best_actions.append(best)
         best_u[i] = float(util(best[None, :])[0])
     changed, worse2 = _stability(best_actions, best_u)
-    return Run(best_u, samp_u, times, changed, worse2, n_ties / iters)
+    return Run(best_u, samp_u, times, changed, worse2, n_ties / iters, cpu)
 
 
 #: Seeds the defaults were tuned on (and every earlier tuning, seeds 0-19) ...
@@ -243,6 +275,8 @@ def _summary(runs: list[Run], iters: int) -> dict[str, float]:
     out["changed"] = float(np.nanmean(np.array([r.changed[1:last] for r in runs])))
     out["worse2"] = float(np.nanmean(np.array([r.worse2[2:last] for r in runs])))
     out["ms"] = float(1e3 * np.median(np.array([r.times[max(0, last - 6) : last] for r in runs])))
+    cpu = [r.cpu[max(0, last - 6) : last] for r in runs if r.cpu is not None]
+    out["cpu_ms"] = float(1e3 * np.median(np.array(cpu))) if cpu else float("nan")
     out["ties"] = float(np.mean([r.ties for r in runs]))
     return out
 
@@ -327,12 +361,13 @@ def main() -> None:
     print(f"\nall families ({len(families)} x {len(seeds)} runs): a* utility; a* changes / gets "
           "worse than 2 iterations before (iterations 2..30); ms per ask+tell at 25..30")
     print("| method | " + " | ".join(str(c) for c in checkpoints)
-          + " | a* changes | worse than i-2 | ms/iter | ties |")
+          + " | a* changes | worse than i-2 | ms/iter (CPU) | ties |")
     print("|---|" + "---|" * (len(checkpoints) + 4))
     for name in methods:
         sm = _summary([r for fam in families for r in res[(fam, name)]], iters)
         print(f"| {name} | " + " | ".join(f"{sm[f'it{c}']:.2f}" for c in checkpoints)
               + f" | {100 * sm['changed']:.0f} % | {100 * sm['worse2']:.1f} % | {sm['ms']:.0f}"
+              + f" ({sm['cpu_ms']:.0f})"
               + f" | {100 * sm['ties']:.0f} % |")
     if not args.no_plots:
         _plots(res, families, list(methods), iters)
@@ -383,17 +418,19 @@ def _timing(space: ActionSpace, n_iter: int, sigma_op: float) -> None:
     """ask()+tell() wall time, hyperparameter fitting included, 3 seeds per operator."""
     print(f"\nask()+tell() wall time of the default (1 thread), iterations 1..{n_iter}, 3 seeds:")
     for label, coin in (("bump operator", False), ("coin-flip operator", True)):
-        ts = []
+        ts, cs = [], []
         for seed in (123, 124, 125):
             util = make_utility("bump", space, np.random.default_rng(seed))
-            ts.append(run_one(space, LearnerConfig(), util, seed, n_iter, sigma_op,
-                              coin_flips=coin).times)
-        t = np.array(ts)
+            r = run_one(space, LearnerConfig(), util, seed, n_iter, sigma_op, coin_flips=coin)
+            ts.append(r.times)
+            cs.append(r.cpu)
+        t, c_t = np.array(ts), np.array(cs)
         for c in (10, 50, 100, 200):
             if c <= n_iter:
                 w = 1e3 * t[:, max(0, c - 6) : c + 5].ravel()  # iterations c-5 .. c+5
+                cw = 1e3 * c_t[:, max(0, c - 6) : c + 5].ravel()
                 print(f"  {label:18s} iteration {c:3d}: median {np.median(w):6.1f} ms, "
-                      f"max {w.max():6.1f} ms")
+                      f"max {w.max():6.1f} ms (CPU: median {np.median(cw):6.1f} ms)")
 
 
 if __name__ == "__main__":

@@ -113,7 +113,7 @@ class LearnerConfig(BaseModel):
     line_kind: Literal["paper", "isotropic"] = "isotropic"
     line_step_grid_units: Annotated[float, Field(gt=0.0)] = 0.5
     snap_to_grid: bool = True
-    n_lines: Annotated[int, Field(ge=1)] = 5
+    n_lines: Annotated[int, Field(ge=1)] = 10
     gradient_line: bool = False
     n_random_candidates: Annotated[int, Field(ge=0)] = 0
     line_anchor_lag: Annotated[int, Field(ge=1, le=2)] = 1
@@ -121,8 +121,8 @@ class LearnerConfig(BaseModel):
     best_lcb_beta: Annotated[float, Field(ge=0.0)] = 1.0
     best_draws: Annotated[int, Field(ge=1)] = 256
     acquisition: Literal["lines", "random"] = "lines"
-    batch_rule: Literal["self_sparring", "incumbent", "eubo"] = "self_sparring"
-    best_switch_z: Annotated[float, Field(ge=0.0)] = 0.0
+    batch_rule: Literal["self_sparring", "incumbent", "eubo"] = "eubo"
+    best_switch_z: Annotated[float, Field(ge=0.0)] = 0.5
     lengthscale_prior: Literal["uniform", "paper"] = "uniform"
     tie_model: Literal["split", "davidson"] = "split"
     tie_nu: Annotated[float, Field(gt=0.0)] = 1.0

@@ -45,6 +45,15 @@ FloatArray = npt.NDArray[np.float64]
 
 STATE_SCHEMA = "gaitpref.learner_state/1"
 
+#: Configuration fields added after the first stored states, with the values that reproduce
+#: what those states ran: a stored experiment resumes exactly as it was, whatever the defaults.
+LEGACY_CONFIG: dict[str, Any] = {
+    "best_switch_z": 0.0,
+    "lengthscale_prior": "uniform",
+    "tie_model": "split",
+    "tie_nu": 1.0,
+}
+
 
 @dataclass(frozen=True)
 class PosteriorSummary:
@@ -121,7 +130,10 @@ class LineCoSparNLP:
         self._failures: list[int] = []  # failed executions per action
         self._comparisons: list[tuple[int, int, float, str]] = []  # winner, loser, weight, kind
         self._ties: list[tuple[int, int]] = []
-        self._best_history: list[int] = []
+        self._best_history: list[int] = []  # the rule's a* (lines are drawn through it)
+        #: the recommended a* (:meth:`best`): the rule's, held while a newcomer is not ahead by
+        #: ``best_switch_z`` (equal to ``_best_history`` when ``best_switch_z`` is 0)
+        self._recommended: list[int] = []
         self._pending: list[FloatArray] | None = None
         self._iteration = 0
         self._post: LaplacePosterior | None = None
@@ -255,12 +267,12 @@ class LineCoSparNLP:
             self._post = laplace_fit(K, self._comps(), self._link)
         return self._post
 
-    def _best_index(self, post: LaplacePosterior) -> int:
-        new = self._rule_best_index(post)
+    def _recommend(self, post: LaplacePosterior, new: int) -> int:
+        """The recommended ``a*``: the incumbent unless ``new`` is clearly ahead."""
         z_min = self.config.best_switch_z
-        if z_min <= 0.0 or not self._best_history:
+        if z_min <= 0.0 or not self._recommended:
             return new
-        old = self._best_history[-1]
+        old = self._recommended[-1]
         if new == old:
             return new
         # stay with the incumbent unless the newcomer is ahead by z_min sd of the difference
@@ -269,7 +281,8 @@ class LineCoSparNLP:
         gap = float(post.mean[new] - post.mean[old])
         return new if gap > z_min * np.sqrt(max(var, 0.0)) else old
 
-    def _rule_best_index(self, post: LaplacePosterior) -> int:
+    def _best_index(self, post: LaplacePosterior) -> int:
+        """``a*`` by ``best_rule`` (the anchor of the next lines)."""
         if self.config.best_rule == "lcb":
             sd = np.sqrt(np.clip(np.diag(post.covariance()), 0.0, None))
             return int(np.argmax(post.mean - self.config.best_lcb_beta * sd))
@@ -487,14 +500,17 @@ class LineCoSparNLP:
                 max_iter=self.config.hyper_max_iter,
             )
             self._kernel = fit.kernel
-        self._best_history.append(self._best_index(self._posterior()))
+        post = self._posterior()
+        new = self._best_index(post)
+        self._recommended.append(self._recommend(post, new))
+        self._best_history.append(new)
 
     # ---- results ---------------------------------------------------------------------------
     def best(self) -> FloatArray:
         """``a*``: ``(dim,)`` the best executed action so far [raw units]."""
         if not self._best_history:
             raise InputError("best", "no feedback yet", "call ask() and tell() first")
-        return self._actions[self._best_history[-1]].copy()
+        return self._actions[self._recommended[-1]].copy()
 
     def posterior(self) -> PosteriorSummary:
         """Executed actions with the posterior mean and covariance over them."""
@@ -508,7 +524,7 @@ class LineCoSparNLP:
             actions=self._executed(),
             mean=post.mean.copy(),
             cov=post.covariance(),
-            best_index=self._best_history[-1],
+            best_index=self._recommended[-1],
             lengthscales=ls_raw,
             signal_variance=self._kernel.signal_variance,
         )
@@ -554,6 +570,7 @@ class LineCoSparNLP:
             "comparisons": [[w, l, c, k] for w, l, c, k in self._comparisons],
             "ties": [list(t) for t in self._ties],
             "best_history": list(self._best_history),
+            "recommended": list(self._recommended),
             "pending": None if self._pending is None else [a.tolist() for a in self._pending],
             "iteration": self._iteration,
             "rng": self._rng.bit_generator.state,
@@ -579,7 +596,7 @@ class LineCoSparNLP:
             )
         try:
             space = ActionSpace.model_validate(state["space"])
-            cfg = LearnerConfig.model_validate(state["config"])
+            cfg = LearnerConfig.model_validate({**LEGACY_CONFIG, **state["config"]})
             obj = cls(space, int(state["n_per_iteration"]), int(state["random_seed"]), config=cfg)
             k = state["kernel"]
             obj._kernel = SquaredExponentialARD(
@@ -594,6 +611,7 @@ class LineCoSparNLP:
             ]
             obj._ties = [(int(a), int(b)) for a, b in state["ties"]]
             obj._best_history = [int(i) for i in state["best_history"]]
+            obj._recommended = [int(i) for i in state.get("recommended", obj._best_history)]
             pend = state["pending"]
             obj._pending = None if pend is None else [np.asarray(a, dtype=float) for a in pend]
             obj._iteration = int(state["iteration"])

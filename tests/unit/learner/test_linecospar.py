@@ -216,7 +216,8 @@ def test_random_acquisition_baseline() -> None:
 
 @pytest.mark.parametrize("rule", ["lcb", "probable"])
 def test_uncertainty_aware_best_rules(rule: str) -> None:
-    cfg = LearnerConfig(best_rule=rule)  # type: ignore[arg-type]
+    # the rule alone (the default's switching margin would hold an earlier a*)
+    cfg = LearnerConfig(best_rule=rule, best_switch_z=0.0)  # type: ignore[arg-type]
     learner = run(LineCoSparNLP(SPACE, random_seed=11, config=cfg), 8)
     post = learner.posterior()
     sd = np.sqrt(np.diag(post.cov))
@@ -242,3 +243,28 @@ def test_from_history_validates_its_input() -> None:
         LineCoSparNLP.from_history(SPACE, acts, [(0, 2)])
     learner = LineCoSparNLP.from_history(SPACE, acts, [(1, 0)])
     np.testing.assert_array_equal(learner.best(), acts[1])
+
+
+def test_recommendation_margin_holds_a_star_until_a_newcomer_is_clearly_ahead() -> None:
+    cfg = LearnerConfig(best_switch_z=0.5)
+    learner = LineCoSparNLP(SPACE, random_seed=8, config=cfg)
+    follow = LineCoSparNLP(SPACE, random_seed=8, config=cfg.model_copy(
+        update={"best_switch_z": 0.0}))
+    held = 0
+    for _ in range(15):
+        b = learner.ask()
+        assert all(np.array_equal(x, y) for x, y in zip(b, follow.ask(), strict=True))
+        learner.tell(answer(b))
+        follow.tell(answer(b))
+        post = learner.posterior()
+        rule = int(np.argmax(post.mean))  # the rule's a*: the lines still go through it
+        rec = post.best_index
+        np.testing.assert_array_equal(learner.best(), post.actions[rec])
+        if rec != rule:
+            held += 1
+            d = post.mean[rule] - post.mean[rec]
+            var = post.cov[rule, rule] + post.cov[rec, rec] - 2 * post.cov[rule, rec]
+            assert 0.0 <= d <= 0.5 * np.sqrt(var) + 1e-12  # not clearly ahead
+    assert held > 0  # the margin did hold a* at least once on this run
+    again = LineCoSparNLP.from_json(learner.to_json())
+    np.testing.assert_array_equal(again.best(), learner.best())

@@ -1,11 +1,18 @@
-"""Thompson draws: the posterior's mean and covariance (statistically), distinct batches."""
+"""Thompson draws: the posterior's mean and covariance (statistically), distinct batches;
+the EUBO pair (closed form against Monte Carlo)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.learner.thompson import draw, posterior_sampler, self_sparring_batch
+from services.learner.thompson import (
+    draw,
+    eubo_pair,
+    expected_best_of_pair,
+    posterior_sampler,
+    self_sparring_batch,
+)
 from shared.errors import InputError
 
 
@@ -50,3 +57,32 @@ def test_batch_falls_back_to_the_mean_order_when_draws_repeat() -> None:
 def test_batch_size_is_checked() -> None:
     with pytest.raises(InputError, match="n"):
         self_sparring_batch(np.zeros(2), np.eye(2), 3, np.random.default_rng(0))
+
+
+def test_expected_best_of_pair_matches_monte_carlo() -> None:
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(4, 4))
+    cov = A @ A.T * 0.1 + 0.01 * np.eye(4)
+    mean = rng.normal(size=4)
+    e = expected_best_of_pair(mean, cov)
+    draws = rng.multivariate_normal(mean, cov, size=400_000)
+    for i in range(4):
+        assert e[i, i] == pytest.approx(mean[i])
+        for j in range(4):
+            if i != j:
+                mc = np.maximum(draws[:, i], draws[:, j]).mean()
+                assert e[i, j] == pytest.approx(mc, abs=5e-3)
+    np.testing.assert_allclose(e, e.T, atol=1e-12)
+
+
+def test_eubo_pair_values_uncertainty_and_respects_the_anchor() -> None:
+    # equal means: the uncertain pair is worth more than the known one
+    mean = np.array([1.0, 1.0, 0.9, 0.9])
+    cov = np.diag([1e-6, 1e-6, 0.5, 0.5])
+    assert sorted(eubo_pair(mean, cov)) == [2, 3]
+    i, j = eubo_pair(mean, cov, anchor=0)
+    assert i == 0 and j in (2, 3)
+    with pytest.raises(InputError, match="mean"):
+        eubo_pair(np.zeros(1), np.eye(1))
+    with pytest.raises(InputError, match="cov"):
+        eubo_pair(np.zeros(3), np.eye(2))
