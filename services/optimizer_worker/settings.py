@@ -239,10 +239,11 @@ class WorkerSettings(OptimizerClientSettings, BaseSettings):
     @model_validator(mode="after")
     def _check_timing(self) -> WorkerSettings:
         task_limit = self.effective_task_time_limit_s
-        if task_limit <= self.solve_time_limit_s:
+        if task_limit <= self.solve_wall_bound_s:
             raise ValueError(
-                f"task_time_limit_s ({task_limit:g}) must exceed solve_time_limit_s "
-                f"({self.solve_time_limit_s:g}): Celery would kill a solve IPOPT would still stop"
+                f"task_time_limit_s ({task_limit:g}) must exceed max_slowdown x "
+                f"solve_time_limit_s ({self.solve_wall_bound_s:g}): Celery would kill a solve "
+                "IPOPT would still stop; raise it, or lower max_slowdown"
             )
         if self.visibility_timeout_s <= task_limit:
             raise ValueError(

@@ -121,7 +121,8 @@ def test_a_task_past_the_hard_time_limit_fails_clearly_and_the_worker_serves_on(
     url = redis_factory().url
     # A 2.5 s hard limit; IPOPT stops at 1.5 s. A gait of a 60-node mesh must first build its
     # NLP inside the task (the worker inherited only the 10-node one): far past 2.5 s.
-    env = {"GAITPREF_TASK_TIME_LIMIT_S": "2.5", "GAITPREF_SOLVE_TIME_LIMIT_S": "1.5"}
+    env = {"GAITPREF_TASK_TIME_LIMIT_S": "2.5", "GAITPREF_SOLVE_TIME_LIMIT_S": "1.5",
+           "GAITPREF_MAX_SLOWDOWN": "1"}  # (a wall-clock cap: the 2.5 s must exceed it)
     worker = worker_factory(url, solver_options=OPTIONS, env=env)
     settings = WorkerSettings(redis=RedisSettings(url=url, retry_budget_s=5.0),
                               solver_options=OPTIONS)

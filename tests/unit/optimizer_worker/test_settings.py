@@ -39,6 +39,13 @@ def test_visibility_timeout_must_exceed_the_task_limit() -> None:
     assert s.solve_wall_bound_s == pytest.approx(30.0)
 
 
+def test_the_task_limit_must_exceed_the_wall_bound_of_a_solve() -> None:
+    with pytest.raises(ValidationError, match="max_slowdown"):  # 3 x 12 s of wall time
+        WorkerSettings(task_time_limit_s=30.0)
+    s = WorkerSettings(task_time_limit_s=30.0, max_slowdown=2.0)
+    assert s.solve_wall_bound_s == pytest.approx(24.0)
+
+
 def test_the_lease_must_fit_the_recovery_budget() -> None:
     with pytest.raises(ValidationError, match="recovery_budget_s"):
         WorkerSettings(lease_ttl_s=28.0, lease_period_s=2.0)
