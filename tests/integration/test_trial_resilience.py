@@ -242,7 +242,7 @@ def test_a_service_killed_mid_trial_5_times_walks_no_gait_twice(
     try:
         while mid_trial < 5:
             tid = wait_record(store, eid, walking_trial(rig, killed), timeout_s=240)
-            time.sleep(delays_s[len(killed)])
+            time.sleep(delays_s[len(killed) % len(delays_s)])
             procs[-1].kill()
             killed.add(tid)
             rec = store.load(eid)
