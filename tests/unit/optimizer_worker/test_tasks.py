@@ -1,4 +1,4 @@
-"""Validation of solve_gait payloads (pure: no worker, no Redis)."""
+"""Validation of solve_gait payloads and the NLP a worker builds (pure: no worker, no Redis)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ import pytest
 
 from services.optimizer_worker.celery_app import make_app
 from services.optimizer_worker.settings import WorkerSettings
-from services.optimizer_worker.tasks import RejectedRequestError, validate_request
+from services.optimizer_worker.tasks import RejectedRequestError, build_solver, validate_request
 from shared.action_space import ActionSpace
 from shared.errors import InputError
-from shared.schemas.gait import GaitRequest
+from shared.robot_model import AmberParams
+from shared.schemas.gait import GaitRequest, SolverOptions
 
 SPACE = ActionSpace.paper_default()
 GOOD = [0.45, 0.5, 0.07, -0.5, 0.3]
@@ -54,3 +55,15 @@ def test_rejection_survives_the_json_result_backend() -> None:
 def test_request_schema_round_trips() -> None:
     r = GaitRequest(action=GOOD, warm_start_id="gaitpref:gait:m:o:g:1,2")
     assert validate_request(r.model_dump(mode="json"), space=SPACE) == r
+
+
+def test_a_workers_nlp_counts_its_budget_in_cpu_seconds_bounded_by_the_slowdown() -> None:
+    settings = WorkerSettings(
+        solver_options=SolverOptions(n_nodes=10, fine_n_nodes=None, certify=False),
+        solve_time_limit_s=7.0, max_slowdown=2.5, seed_library=False,
+    )
+    solver = build_solver(settings, AmberParams(), settings.solver_options)
+    assert solver.options.max_wall_time_s == 7.0  # the budget (CPU seconds)
+    assert solver.max_slowdown == 2.5  # its wall time bounded by 17.5 s
+    assert settings.solve_wall_bound_s == pytest.approx(17.5)
+    assert settings.effective_task_time_limit_s > settings.solve_wall_bound_s
