@@ -140,6 +140,18 @@ class _Posterior:
     std: FloatArray  # (n,)
     best_index: int | None
     problem: str  # why there is none ("" when there is)
+    best_rule: str = ""  # how the learner picks a* (for the notes)
+
+
+def _best_rule_text(learner: LineCoSparNLP) -> str:
+    """How ``learner`` picks ``a*``, in words (``LearnerConfig.best_rule``)."""
+    cfg = learner.config
+    text = {"mean": "argmax of μ", "lcb": f"argmax of μ − {cfg.best_lcb_beta:g}σ",
+            "probable": "most often best in posterior draws"}.get(cfg.best_rule, cfg.best_rule)
+    switch = float(getattr(cfg, "best_switch_z", 0.0) or 0.0)
+    if switch > 0:
+        text += f", moved only when better by more than {switch:g}σ"
+    return text
 
 
 def _posterior(record: ExperimentRecord, space: ActionSpace | None) -> tuple[_Posterior,
@@ -159,7 +171,8 @@ def _posterior(record: ExperimentRecord, space: ActionSpace | None) -> tuple[_Po
         return _Posterior(learner, np.zeros((0, sp.dim)), np.zeros(0), np.zeros(0), None,
                           "no feedback told to the learner yet"), sp
     std = np.sqrt(np.clip(np.diag(post.cov), 0.0, None))
-    return _Posterior(learner, post.actions, post.mean, std, post.best_index, ""), sp
+    return _Posterior(learner, post.actions, post.mean, std, post.best_index, "",
+                      _best_rule_text(learner)), sp
 
 
 # ---- drawing helpers ---------------------------------------------------------------------------
@@ -270,8 +283,8 @@ def _posterior_figure(post: _Posterior, space: ActionSpace, *, std: bool) -> Fig
     assert mesh is not None
     cbar = fig.colorbar(mesh, ax=axes, shrink=0.85, pad=0.01)
     cbar.set_label(("σ" if std else "μ") + " [utility, -]", fontsize=10)
-    _note(fig, "grey: no executed action projects there; several on one cell: the one with the "
-          "highest mean")
+    _note(fig, f"★ a*: the learner's best ({post.best_rule}); grey: no executed action "
+          "projects there; several on one cell: the one with the highest mean")
     return fig
 
 
@@ -414,7 +427,8 @@ def _a_star_figure(record: ExperimentRecord, post: _Posterior, space: ActionSpac
         ax.set_ylabel(axis_label(space, d).replace(" [", "\n["), fontsize=9)
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=8)
-    axes[-1].set_xlabel("iteration", fontsize=10)
+    axes[-1].set_xlabel("iteration" + (f"  (a*: {post.best_rule})" if post.best_rule else ""),
+                        fontsize=10)
     axes[-1].xaxis.get_major_locator().set_params(integer=True)
     return fig
 
