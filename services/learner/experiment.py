@@ -421,6 +421,9 @@ class ExperimentService:
                 for t in cur.trials:
                     s = t.summary
                     reason = t.solve_message if t.solve_status == "failed" else t.not_run_reason
+                    if not t.trial_done and t.aborted_attempts:  # being run again: say why
+                        last = t.aborted_attempts[-1]
+                        reason = clip_reason(f"run again ({last.kind}): {last.reason}")
                     if s is not None and not s.walked:
                         reason = f"{s.outcome}: {s.reason}" if s.reason else s.outcome
                     slots.append(

@@ -319,6 +319,11 @@ def test_a_lost_bridge_or_router_aborts_the_trial_in_seconds_and_it_is_retried(
             lost[what] = tid
             assert aborted.kind == "link_lost"
             assert "alive/bridge" in aborted.reason, aborted.reason
+            if what == "bridge":  # the learner's session still has its router: it tells why
+                operator.client.wait_for(lambda tid=tid: next(
+                    (sl for st in operator.client.states for sl in st.slots
+                     if sl.trial_id == tid and sl.reason.startswith("run again (link_lost)")),
+                    None), 10.0)
             # a restarted bridge (or router): the gait is run again, a new trial id
             t_back = time.time()
             if what == "bridge":
