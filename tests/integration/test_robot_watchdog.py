@@ -208,9 +208,10 @@ def test_a_trial_started_past_the_bridge_is_stopped_by_the_robot(
 
 
 def test_a_malformed_estop_still_stops_the_trial(a_star: dict[str, Any]) -> None:
-    """An estop with a 100 kB reason is refused by the schema, and the trial is stopped anyway.
+    """An estop with a 100 kB reason is refused unparsed (over the 64 KiB cap of a robot-protocol
+    message), and the trial is stopped anyway.
 
-    (100 kB, not the 10 MB of the unit test: moving 10 MB through the router occupies zenoh's
+    (100 kB, not 10 MB: moving 10 MB through the router occupies zenoh's
     receive threads, shared by every session of this process, for longer than the bridge's
     0.5 s telemetry watchdog, which would then stop the trial first.)"""
     with in_process_rig("wd-estop") as (_bridge, robot, client):
@@ -227,7 +228,7 @@ def test_a_malformed_estop_still_stops_the_trial(a_star: dict[str, Any]) -> None
         err = client.wait_for(
             lambda: next((e for e in client.errors if e.key_expr.endswith("/control")), None), 5
         )
-        assert "reason" in err.reason and len(err.reason) <= 500
+        assert "MAX_MESSAGE_BYTES" in err.reason and len(err.reason) <= 500
         assert len(err.payload_excerpt) < 1024
         _wait(lambda: not robot.running, 0.5, "the control thread to exit")
 
