@@ -64,8 +64,8 @@ class _Peer:
 
     def ask(self) -> list[FloatArray]:
         if self.model is None:
-            pts = self.space.random_grid_actions(self.rng, 2)
-            self.pending = [np.asarray(p, dtype=float) for p in pts]
+            first = self.space.random_grid_actions(self.rng, 2)
+            self.pending = [np.asarray(p, dtype=float) for p in first]
             return self.pending
         from botorch.acquisition.preference import qExpectedUtilityOfBestOption
         from botorch.optim import optimize_acqf
