@@ -435,6 +435,15 @@ class ExperimentService:
                                 None if s is None else s.mean_forward_velocity_mps
                             ),
                             mcot=None if s is None else s.mcot,
+                            walked=None if s is None else s.walked,
+                            tracking_error_rms_rad=(
+                                None if s is None else s.tracking_error_rms_rad
+                            ),
+                            peak_impact_velocity_mps=(
+                                None if s is None else s.peak_impact_velocity_mps
+                            ),
+                            certified=t.certified,
+                            certificate_failures=t.certificate_failures,
                         )
                     )
                 if cur.phase == "awaiting_preference":

@@ -188,6 +188,12 @@ class SlotState(BaseModel):
     steps_taken: int | None = None
     mean_forward_velocity_mps: float | None = None
     mcot: float | None = None
+    walked: bool | None = None
+    tracking_error_rms_rad: float | None = None
+    peak_impact_velocity_mps: float | None = None
+    #: The gait's certificate verdict (None: none, e.g. SolverOptions.certify=False) and why not.
+    certified: bool | None = None
+    certificate_failures: list[str] = Field(default_factory=list)
 
 
 class ExperimentState(BaseModel):
