@@ -5,6 +5,7 @@ states (written before these, and before the newer configuration fields) load an
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,3 +149,16 @@ def test_old_states_load_and_resume_as_they_ran(pending: bool) -> None:
     resumed.ask()
     resumed.tell([], solve_failed=[0])  # and the new feedback kinds work on a resumed one
     assert resumed.known_infeasible.shape == (1, 5)
+
+
+def test_a_state_written_by_the_previous_version_resumes_exactly() -> None:
+    """``data/learner_state_038ba96.json``: a state the learner wrote before this change (a
+    fall told with ``failed``, a batch pending), with the next three batches it proposed."""
+    rec = json.loads((Path(__file__).parent / "data" / "learner_state_038ba96.json").read_text())
+    assert "best_switch_z" not in rec["state"]["config"]
+    learner = LineCoSparNLP.from_state(rec["state"])
+    for want in rec["next_batches"]:
+        got = learner.ask()
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        learner.tell(answer(got))
+    np.testing.assert_array_equal(learner.best(), rec["best_after"])
