@@ -184,7 +184,7 @@ class WorkerSettings(OptimizerClientSettings, BaseSettings):
     #: wall-time cap (before issue 12). 3 (benchmarks/deadline_bench.py: 3 experiments x 2
     #: batches of 4 certified solves on 2 workers plus 2 CPU hogs of a shared 2-core machine,
     #: two runs): 6 of 48 solves timed out at load 8-12, against 26 of 48 with the fixed cap at
-    #: load 3-13; the rest ran past 3 x (raise it on a host shared that much).
+    #: load 3-13 (raise it on a host shared more than that).
     max_slowdown: Annotated[float, Field(ge=1, le=10)] = 3.0
     #: Celery's hard ``time_limit`` of a task (the process is killed past it); ``None`` =
     #: ``max_slowdown`` x (``solve_time_limit_s`` + 14 s).
