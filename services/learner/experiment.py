@@ -76,6 +76,7 @@ from scipy.special import ndtr
 
 from services.learner.experiment_store import ExperimentStore, StaleRecordError
 from services.learner.linecospar import LineCoSparNLP
+from services.learner.replay import AskOp, LearnerOp, TellOp, replay_ops
 from shared import keys
 from shared.action_space import ActionSpace
 from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
@@ -91,6 +92,7 @@ from shared.schemas.bridge import (
 from shared.schemas.experiment import (
     AbortedAttempt,
     AbortKind,
+    ArchivedIteration,
     ExperimentConfig,
     ExperimentError,
     ExperimentPhase,
@@ -102,6 +104,8 @@ from shared.schemas.experiment import (
     SlotState,
     ToldFeedback,
     TrialRecord,
+    Undo,
+    UndoEntry,
     slot_index,
     slot_label,
 )
@@ -319,6 +323,8 @@ class ExperimentService:
         #: Trial ids this process sent or settled (asked the bridge about), and adopted.
         self._settled: set[str] = set()
         self._trials_adopted: set[str] = set()
+        #: Set by an undo: the iteration being solved and run was archived, stop it.
+        self._abandon = threading.Event()
         self.preference_key = keys.experiment_key(experiment_id, keys.EXPERIMENT_PREFERENCE_LEAF)
 
     # ---- state -----------------------------------------------------------------------------
@@ -360,6 +366,7 @@ class ExperimentService:
                         created_at_unix_s=now,
                         updated_at_unix_s=now,
                         learner_state=learner.state_dict(),
+                        initial_learner_state=learner.state_dict(),
                     )
                 )
                 log.info("experiment %s created", self.experiment_id)
@@ -524,10 +531,13 @@ class ExperimentService:
                 self._publish(self._prompt_message(cur))
                 self._request_presolve_plan()  # resumed at the prompt
                 return True
-        self._solve_and_run(cur.iteration, stop)
+        iteration = cur.iteration
+        self._solve_and_run(iteration, stop)
         with self._lock:
             cur = self.record.current
             assert cur is not None
+            if cur.iteration != iteration or cur.phase == "awaiting_preference":
+                return True  # undone meanwhile: the earlier iteration awaits its answer again
             if stop.is_set() or not all(t.trial_done for t in cur.trials):
                 return True
             walking = [i for i, t in enumerate(cur.trials) if t.walked]
@@ -602,6 +612,7 @@ class ExperimentService:
             leftovers, self._adopted = list(self._adopted.values()), {}
             real = [k for k in todo if k not in adopted]
             actions = [cur.trials[k].action for k in real]
+            self._abandon = abandon = threading.Event()
         for p in leftovers:
             p.cancel.set()
         finished: queue.Queue[tuple[int, GaitResult | None] | BaseException] = queue.Queue()
@@ -615,7 +626,7 @@ class ExperimentService:
         complete = False
         try:
             while pending:
-                if stop.is_set():
+                if stop.is_set() or abandon.is_set():
                     return
                 try:
                     item = finished.get(timeout=0.2)
@@ -688,6 +699,10 @@ class ExperimentService:
         with self._lock:
             cur = self.record.current
             assert cur is not None
+            if cur.phase in ("awaiting_preference", "told"):  # its iteration was undone
+                log.info("experiment %s: a solve of an archived iteration is dropped",
+                         self.experiment_id)
+                return None
             t = cur.trials[k]
             r = got.result
             certified, failures = certification_of(r)
@@ -1016,8 +1031,12 @@ class ExperimentService:
                           ) -> tuple[PreferenceAck, ExperimentError | None]:
         """Validate one preference message and tell it (never raises on bad input).
 
+        The key carries other operator messages too, dispatched on ``schema_name``:
+        ``gaitpref.undo`` (:class:`Undo`, see :meth:`_undo`); anything else is parsed as a
+        :class:`Preference`.
+
         Args:
-            payload: the message bytes (JSON :class:`Preference`).
+            payload: the message bytes (JSON :class:`Preference` or :class:`Undo`).
             key_expr: the key it arrived on (for the error report). On an operator's own
                 ``preference/<operator>`` key (:func:`shared.keys.preference_key`) that operator
                 is the preference's ``operator``: a locked-down router lets only the
@@ -1031,17 +1050,28 @@ class ExperimentService:
         message_id: str | None = None
         iteration: int | None = None
         try:
-            pref = _parse_preference(payload)
-            message_id, iteration = pref.message_id, pref.iteration
+            msg = _parse_message(payload)
+            message_id, iteration = msg.message_id, msg.iteration
             sender = keys.operator_of_preference_key(key_expr)
             if sender is not None:
-                if pref.operator not in ("", sender):
+                if msg.operator not in ("", sender):
                     raise InputError(
-                        "operator", f"is {pref.operator!r}, but the message came from "
+                        "operator", f"is {msg.operator!r}, but the message came from "
                         f"operator {sender!r} (its key)",
                         f"leave operator empty or send {sender!r}")
-                pref = pref.model_copy(update={"operator": sender})
+                msg = msg.model_copy(update={"operator": sender})
+            if isinstance(msg, Undo):
+                with self._lock:
+                    return self._handle_undo(msg, now), None
+            pref = msg
+            assert iteration is not None
             with self._lock:
+                undone = _undo_of(self.record, message_id)
+                if undone is not None:
+                    raise PreferenceRejectedError(
+                        "message_id", f"{message_id!r} was answered and then undone (undo "
+                        f"{undone.message_id!r} by {undone.operator or 'an operator'})",
+                        "send the answer again as a new message (a new message_id)")
                 if message_id in self.record.applied_message_ids:
                     if _conflicting(self.record, pref):
                         raise PreferenceRejectedError(
@@ -1075,6 +1105,128 @@ class ExperimentService:
                 "payload", f"the service failed on this message ({type(exc).__name__})",
                 "report it with the payload excerpt; a well-formed preference still works")
             return self._rejection(bug, payload, key_expr, now, message_id, iteration)
+
+    def _handle_undo(self, undo: Undo, now: float) -> PreferenceAck:
+        """Apply (or acknowledge again) one :class:`Undo` (called with the lock held)."""
+        rec = self.record
+        if undo.message_id in rec.applied_message_ids:
+            done = next((u for u in rec.undos if u.message_id == undo.message_id), None)
+            if done is None:
+                raise PreferenceRejectedError(
+                    "message_id", f"{undo.message_id!r} is already used for a preference",
+                    "use a new message_id for the undo")
+            return PreferenceAck(
+                experiment_id=self.experiment_id, message_id=undo.message_id,
+                iteration=done.undone_iteration, accepted=True, duplicate=True,
+                t_unix_s=now,
+            )
+        entry = self._undo(undo, now)
+        return PreferenceAck(
+            experiment_id=self.experiment_id, message_id=undo.message_id,
+            iteration=entry.undone_iteration, accepted=True, a_star=self._last_a_star(),
+            t_unix_s=now,
+        )
+
+    def _last_a_star(self) -> list[float] | None:
+        history = self.record.a_star_history
+        return history[-1] if history else None
+
+    def _undo(self, undo: Undo, now: float) -> UndoEntry:
+        """Undo the last operator answer (called with the lock held).
+
+        Semantics: the last iteration ``j`` answered by an operator goes back to
+        ``awaiting_preference`` (its gaits and trials stay: only its answer is taken back);
+        every later iteration (the next batch, proposed when ``j`` was told, and any told
+        automatically since) is archived in :attr:`ExperimentRecord.archived_iterations`,
+        its solves and pre-solves cancelled. The learner is replayed from its initial state
+        through the log of iterations ``< j`` and asks for ``j``'s batch again: exactly the
+        state it had awaiting ``j``'s answer (the replay checks each batch equals the
+        recorded one). Refused while a gait of a later iteration is on the robot.
+
+        Raises:
+            PreferenceRejectedError: nothing to undo, not the iteration the operator meant, a
+                trial running, or the log does not replay.
+        """
+        if undo.experiment_id != self.experiment_id:
+            raise PreferenceRejectedError(
+                "experiment_id", f"is {undo.experiment_id!r} but this is experiment "
+                f"{self.experiment_id!r}", f"set experiment_id={self.experiment_id!r} (or send "
+                "the undo to its own experiment)")
+        rec = self.record
+        if rec.status == "finished":
+            raise PreferenceRejectedError("schema_name", "the experiment is finished: nothing "
+                                          "can be undone", "start a new experiment")
+        answered = [it for it in rec.iterations if it.phase == "told" and it.preference]
+        if not answered:
+            raise PreferenceRejectedError(
+                "schema_name", "there is no operator answer to undo",
+                "send an undo only after an accepted preference")
+        target = answered[-1]
+        j = target.iteration
+        if undo.iteration is not None and undo.iteration != j:
+            raise PreferenceRejectedError(
+                "iteration", f"is {undo.iteration} but the last answer is iteration {j}'s",
+                f"send iteration={j} (or leave it out to undo the last answer)")
+        later = rec.iterations[j + 1:]
+        for it in later:
+            for t in it.trials:
+                if t.trial_id is not None and not t.trial_done:
+                    raise PreferenceRejectedError(
+                        "iteration", f"gait {t.slot} of iteration {it.iteration} is on the "
+                        f"robot (trial {t.trial_id})",
+                        "send the undo again once that trial has ended (or stop the robot)")
+        learner = replay_ops(self._initial_learner(rec), _ops_before(rec, j))
+        assert target.preference is not None
+        entry = UndoEntry(
+            message_id=undo.message_id, operator=undo.operator, reason=undo.reason,
+            received_at_unix_s=now, undone_kind="preference",
+            undone_message_id=target.preference.message_id, undone_iteration=j,
+            undone_preference=target.preference, undone_told=target.told,
+            undone_a_star=target.a_star, archived_iterations=[it.iteration for it in later],
+        )
+        reopened = target.model_copy(update={
+            "phase": "awaiting_preference", "preference": None, "told": None,
+            "a_star": None, "a_star_mean": None, "told_at_unix_s": None,
+            "preference_received_at_unix_s": None, "awaiting_since_unix_s": now,
+        })
+        archived = [ArchivedIteration(record=it, archived_at_unix_s=now,
+                                      undo_message_id=undo.message_id) for it in later]
+        self._save(
+            rec.model_copy(update={
+                "iterations": [*rec.iterations[:j], reopened],
+                "learner_state": learner.state_dict(),
+                "applied_message_ids": [*rec.applied_message_ids, undo.message_id],
+                "undos": [*rec.undos, entry],
+                "archived_iterations": [*rec.archived_iterations, *archived],
+            }),
+            log_entries=[{
+                "kind": "undo", "t_unix_s": now, "message_id": undo.message_id,
+                "operator": undo.operator, "reason": undo.reason, "iteration": j,
+                "undone_message_id": entry.undone_message_id,
+                "archived_iterations": entry.archived_iterations,
+            }],
+        )
+        self._learner = learner
+        self._abandon.set()
+        self._cancel_presolves()
+        self._phase = "awaiting_preference"
+        log.info("experiment %s: iteration %d's answer undone by %s (%s); iterations %s "
+                 "archived", self.experiment_id, j, undo.operator or "an operator",
+                 undo.message_id, entry.archived_iterations)
+        if self._on_event is not None:
+            self._on_event("undone", self.record)
+        self._publish(f"iteration {j}'s answer undone by {undo.operator or 'an operator'}; "
+                      + self._prompt_message(reopened))
+        self._request_presolve_plan()
+        return entry
+
+    def _initial_learner(self, rec: ExperimentRecord) -> LineCoSparNLP:
+        """The learner before any feedback: the stored one, else (older records) a fresh one
+        of the stored state's space, batch size, seed and configuration."""
+        if rec.initial_learner_state is not None:
+            return LineCoSparNLP.from_state(rec.initial_learner_state)
+        now = LineCoSparNLP.from_state(rec.learner_state)
+        return LineCoSparNLP(now.space, now.n_per_iteration, now.random_seed, config=now.config)
 
     def _rejection(self, exc: InputError, payload: bytes, key_expr: str, now: float,
                    message_id: str | None, iteration: int | None
@@ -1524,7 +1676,8 @@ _FIXES = {
     "pairs": "send pairs as a list of {\"winner\": \"A\", \"loser\": \"B\"} with slot letters",
     "no_preference": "send no_preference=true (a JSON boolean, and no pairs) when neither gait "
                      "is better",
-    "schema_name": "set schema_name to 'gaitpref.preference'",
+    "schema_name": "set schema_name to 'gaitpref.preference' (or 'gaitpref.undo' to undo the "
+                   "last answer)",
     "schema_version": "set schema_version to 1 (a JSON integer)",
     "message_id": "give a unique message_id (1..128 characters) or leave it out",
     "reason": "shorten the reason to at most 500 characters",
@@ -1598,6 +1751,28 @@ def _precheck(payload: bytes) -> str:
     return text
 
 
+def _ops_before(rec: ExperimentRecord, j: int) -> list[LearnerOp]:
+    """The learner's op log up to awaiting iteration ``j``'s answer: ask and tell of each
+    iteration before ``j`` (all told), then ask for ``j``'s batch."""
+    ops: list[LearnerOp] = []
+    for it in rec.iterations[:j]:
+        told = it.told
+        if told is None:
+            raise PreferenceRejectedError(
+                f"iterations[{it.iteration}].told", "is missing in the record",
+                "undo only in a record whose earlier iterations were told")
+        ops.append(AskOp(it.iteration, it.actions))
+        ops.append(TellOp(it.iteration, [(w, l) for w, l in told.prefs], told.failed,
+                          None if told.ties is None else [(a, b) for a, b in told.ties]))
+    ops.append(AskOp(j, rec.iterations[j].actions))
+    return ops
+
+
+def _undo_of(rec: ExperimentRecord, message_id: str) -> UndoEntry | None:
+    """The undo that took back the answer ``message_id`` (None: not undone)."""
+    return next((u for u in rec.undos if u.undone_message_id == message_id), None)
+
+
 def _conflicting(rec: ExperimentRecord, pref: Preference) -> bool:
     """Whether an applied message with ``pref``'s id carried other content (its sent time
     aside). A record that did not keep that message (older records) treats it as the same."""
@@ -1614,9 +1789,35 @@ def _canonical(pref: Preference) -> dict[str, Any]:
 
 def _parse_preference(payload: bytes) -> Preference:
     """Parse a preference payload; raise :class:`PreferenceRejectedError` naming the field."""
-    text = _precheck(payload)
+    msg = _parse_message(payload, only_preference=True)
+    assert isinstance(msg, Preference)
+    return msg
+
+
+#: Messages accepted on the preference keys besides :class:`Preference`, by ``schema_name``.
+_OTHER_MESSAGES: dict[str, type[Undo]] = {"gaitpref.undo": Undo}
+
+
+def _schema_name_of(text: str) -> str | None:
+    import json
+
     try:
-        return Preference.model_validate_json(text)
+        data = json.loads(text)
+    except (ValueError, RecursionError):
+        return None
+    name = data.get("schema_name") if isinstance(data, dict) else None
+    return name if isinstance(name, str) else None
+
+
+def _parse_message(payload: bytes, *, only_preference: bool = False) -> Preference | Undo:
+    """Parse a message of the preference key (dispatched on ``schema_name``); raise
+    :class:`PreferenceRejectedError` naming the field."""
+    text = _precheck(payload)
+    model: type[Preference] | type[Undo] = Preference
+    if not only_preference:
+        model = _OTHER_MESSAGES.get(_schema_name_of(text) or "", Preference)
+    try:
+        return model.model_validate_json(text)
     except ValidationError as exc:
         err = exc.errors()[0]
         loc = [str(p) for p in err.get("loc", ())]
@@ -1636,7 +1837,7 @@ def _parse_preference(payload: bytes) -> Preference:
         fix = _FIXES.get(head, "send a gaitpref.preference v1 message (shared/schemas/"
                                "experiment.py; gaitpref experiment schemas)")
         if err.get("type") == "extra_forbidden":
-            fix = f"remove {field} (a gaitpref.preference v1 has no such field)"
+            fix = f"remove {field} (a {model.__name__.lower()} message v1 has no such field)"
         got = err.get("input")
         problem = msg if field == "payload" or got is None or isinstance(got, dict) else (
             f"{msg} (got {got!r:.60})"

@@ -45,6 +45,97 @@ class ReplayStep:
     ties: Sequence[tuple[int, int]] | None = field(default=None)
 
 
+@dataclass(frozen=True)
+class AskOp:
+    """``ask()`` proposed ``actions`` for ``iteration`` (checked on replay)."""
+
+    iteration: int
+    actions: Sequence[Sequence[float]]
+
+
+@dataclass(frozen=True)
+class TellOp:
+    """``tell()`` on the pending batch of ``iteration``."""
+
+    iteration: int
+    prefs: Sequence[tuple[int, int]] = ()
+    failed: Sequence[int] = ()
+    ties: Sequence[tuple[int, int]] | None = None
+    solve_failed: Sequence[int] = ()
+    timed_out: Sequence[int] = ()
+
+
+@dataclass(frozen=True)
+class LabelOp:
+    """``label(action, level)``: an ordinal rating (1..5) of an executed action."""
+
+    action: Sequence[float]
+    level: int
+
+
+@dataclass(frozen=True)
+class SuggestOp:
+    """``suggest(action, dimension, direction)``: a coactive suggestion on an executed action."""
+
+    action: Sequence[float]
+    dimension: int
+    direction: int
+
+
+#: One learner operation of the ordered log (the order matters: a hyperparameter fit starts
+#: from the kernel the previous operation left).
+LearnerOp = AskOp | TellOp | LabelOp | SuggestOp
+
+
+def replay_ops(initial: LineCoSparNLP, ops: Iterable[LearnerOp]) -> LineCoSparNLP:
+    """The learner after applying ``ops`` in order, starting from ``initial`` (not changed).
+
+    Raises:
+        ReplayMismatchError: a replayed ``ask`` proposed another batch than the log's (the
+            iteration is named).
+        InputError: a logged operation is invalid for the learner.
+    """
+    learner = LineCoSparNLP.from_state(initial.state_dict())
+    for op in ops:
+        if isinstance(op, AskOp):
+            got = np.asarray(learner.ask(), dtype=float)
+            want = np.asarray(op.actions, dtype=float)
+            if got.shape != want.shape or not np.array_equal(got, want):
+                raise ReplayMismatchError(
+                    f"iterations[{op.iteration}].actions",
+                    f"were {want.tolist()} in the log but the learner proposes {got.tolist()} "
+                    "on replay",
+                    "replay with the learner version, configuration and seed that wrote the log",
+                )
+        elif isinstance(op, TellOp):
+            extra: dict[str, list[int]] = {}
+            if op.solve_failed:
+                extra["solve_failed"] = list(op.solve_failed)
+            if op.timed_out:
+                extra["timed_out"] = list(op.timed_out)
+            learner.tell(list(op.prefs), failed=list(op.failed),
+                         ties=None if op.ties is None else list(op.ties), **extra)
+        elif isinstance(op, LabelOp):
+            learner.label(list(op.action), int(op.level))  # type: ignore[attr-defined]
+        else:
+            learner.suggest(  # type: ignore[attr-defined]
+                list(op.action), int(op.dimension), int(op.direction))
+    return learner
+
+
+def ops_of_steps(steps: Iterable[ReplayStep], *, ask_next: bool = False,
+                 next_actions: Sequence[Sequence[float]] | None = None,
+                 next_iteration: int = -1) -> list[LearnerOp]:
+    """The op log of told iterations (``ask`` then ``tell`` each)."""
+    ops: list[LearnerOp] = []
+    for step in steps:
+        ops.append(AskOp(step.iteration, step.actions))
+        ops.append(TellOp(step.iteration, step.prefs, step.failed, step.ties))
+    if ask_next and next_actions is not None:
+        ops.append(AskOp(next_iteration, next_actions))
+    return ops
+
+
 def replay(initial: LineCoSparNLP, steps: Iterable[ReplayStep], *,
            ask_next: bool = False) -> LineCoSparNLP:
     """The learner after telling ``steps`` in order, starting from ``initial`` (not changed).
@@ -59,20 +150,7 @@ def replay(initial: LineCoSparNLP, steps: Iterable[ReplayStep], *,
             named).
         InputError: the recorded feedback is invalid for the learner.
     """
-    learner = LineCoSparNLP.from_state(initial.state_dict())
-    for step in steps:
-        batch = learner.ask()
-        want = np.asarray(step.actions, dtype=float)
-        got = np.asarray(batch, dtype=float)
-        if got.shape != want.shape or not np.array_equal(got, want):
-            raise ReplayMismatchError(
-                f"iterations[{step.iteration}].actions",
-                f"were {want.tolist()} in the log but the learner proposes {got.tolist()} on "
-                "replay",
-                "replay with the learner version, configuration and seed that wrote the log",
-            )
-        learner.tell(list(step.prefs), failed=list(step.failed),
-                     ties=None if step.ties is None else list(step.ties))
+    learner = replay_ops(initial, ops_of_steps(steps))
     if ask_next:
         learner.ask()
     return learner

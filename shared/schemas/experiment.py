@@ -126,6 +126,41 @@ class Preference(BaseModel):
         return self
 
 
+class Undo(BaseModel):
+    """client -> service: undo the last operator answer of the experiment.
+
+    Sent on the same key as a :class:`Preference` (the operator's own ``preference/<operator>``
+    key, or the experiment's ``preference`` key); the service dispatches on ``schema_name``.
+    The undone answer and this undo both stay in the record (:class:`UndoEntry`); the learner
+    is rebuilt exactly as a replay of the log without the undone answer. Undoing iteration
+    ``k``'s answer when iteration ``k + 1`` was proposed already archives ``k + 1``
+    (:class:`ArchivedIteration`: its gaits and trials stay in the record, its solves and
+    pre-solves are cancelled) and iteration ``k`` awaits its answer again. Refused while a
+    gait of a later iteration is on the robot (send it again once that trial has ended).
+    ``message_id`` makes it idempotent like a preference's.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.undo"] = "gaitpref.undo"
+    schema_version: Literal[1] = 1
+    experiment_id: ExperimentId
+    #: Guard: the iteration whose answer the operator means to undo (None: the last answer,
+    #: whichever iteration it was). Another one is refused, naming the last answered one.
+    iteration: Annotated[int, Field(ge=0, strict=True)] | None = None
+    reason: Reason = ""
+    operator: Annotated[str, Field(max_length=128)] = ""
+    message_id: MessageId = Field(default_factory=_new_message_id)
+    sent_at_unix_s: float | None = None
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _version_not_bool(cls, v: object) -> object:
+        if isinstance(v, bool):
+            raise ValueError("Input should be 1 (a JSON integer, not a boolean)")
+        return v
+
+
 class ExperimentError(BaseModel):
     """service -> anyone: a rejected message; ``field`` is the offending field, ``fix`` what
     to send instead."""
@@ -446,6 +481,39 @@ class Turnaround(BaseModel):
     fully_presolved: bool
 
 
+class ArchivedIteration(BaseModel):
+    """An iteration taken off the record's line by an undo (kept for the audit trail)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    record: IterationRecord
+    archived_at_unix_s: float
+    #: The :class:`Undo` that archived it.
+    undo_message_id: str
+
+
+class UndoEntry(BaseModel):
+    """One applied :class:`Undo`: who undid what, when, and what was archived."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    message_id: str
+    operator: str = ""
+    reason: str = ""
+    received_at_unix_s: float
+    #: What was undone (``preference``: an iteration's operator answer).
+    undone_kind: Literal["preference", "label", "suggestion"] = "preference"
+    undone_message_id: str
+    undone_iteration: int
+    #: The undone answer itself.
+    undone_preference: Preference | None = None
+    #: The undone iteration's feedback as it was told (``a*`` included).
+    undone_told: ToldFeedback | None = None
+    undone_a_star: Action | None = None
+    #: Later iterations archived by this undo (their numbers).
+    archived_iterations: list[int] = Field(default_factory=list)
+
+
 class ExperimentRecord(BaseModel):
     """Everything about one experiment, as stored in Redis."""
 
@@ -465,6 +533,13 @@ class ExperimentRecord(BaseModel):
     iterations: list[IterationRecord] = Field(default_factory=list)
     #: ids of every applied :class:`Preference` message (duplicates are recognized).
     applied_message_ids: list[str] = Field(default_factory=list)
+    #: The learner's state before any feedback (what an undo replays from; None in older
+    #: records: a fresh learner of the stored state's configuration).
+    initial_learner_state: dict[str, Any] | None = None
+    #: Every applied :class:`Undo`, oldest first.
+    undos: list[UndoEntry] = Field(default_factory=list)
+    #: Iterations archived by undos, oldest first.
+    archived_iterations: list[ArchivedIteration] = Field(default_factory=list)
 
     @property
     def current(self) -> IterationRecord | None:
@@ -501,6 +576,7 @@ class ExperimentRecord(BaseModel):
 
 JSON_SCHEMAS: tuple[type[BaseModel], ...] = (
     Preference,
+    Undo,
     PreferenceAck,
     ExperimentError,
     ExperimentState,

@@ -572,3 +572,93 @@ def test_a_trial_left_finished_is_adopted_and_one_never_started_sent_again(
     else:
         assert [(x.trial_id, x.kind) for x in a.aborted_attempts] == [(left, "never_started")]
         assert a.trial_id != left and a.summary.trial_id == a.trial_id
+
+
+# ---- undo -------------------------------------------------------------------------------------
+
+
+def undo_payload(**fields: Any) -> bytes:
+    base: dict[str, Any] = {"schema_name": "gaitpref.undo", "experiment_id": "e1"}
+    base.update(fields)
+    return json.dumps({k: v for k, v in base.items() if v is not None}).encode()
+
+
+def test_an_undo_rebuilds_the_learner_exactly_and_keeps_the_audit_trail(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    _, learner = seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    awaiting = learner.state_dict()  # the learner awaiting iteration 0's answer
+    svc, states = service_for("e1")
+    alice = keys.preference_key("e1", "alice")
+    ack, err = svc.handle_preference(payload(message_id="m1"), key_expr=alice)
+    assert ack.accepted and err is None
+    told = svc.learner.state_dict()
+    with svc._lock:
+        svc._propose()  # iteration 1 proposed (solving): the undo archives it
+    assert svc.record.current is not None and svc.record.current.iteration == 1
+
+    ack, err = svc.handle_preference(undo_payload(message_id="u1", reason="misclick"),
+                                     key_expr=alice)
+    assert err is None and ack.accepted and ack.iteration == 0 and ack.message_id == "u1"
+    assert svc.learner.state_dict() == awaiting  # bit for bit, pending batch included
+    stored = store.load("e1")
+    assert stored is not None and stored.learner_state == awaiting
+    assert [it.iteration for it in stored.iterations] == [0]
+    it0 = stored.iterations[0]
+    assert it0.phase == "awaiting_preference" and it0.preference is None and it0.told is None
+    assert it0.trials[0].summary is not None  # its gaits and trials stay
+    (u,) = stored.undos
+    assert (u.message_id, u.operator, u.reason, u.undone_iteration) == ("u1", "alice",
+                                                                        "misclick", 0)
+    assert u.undone_preference is not None and u.undone_preference.message_id == "m1"
+    assert u.undone_preference.operator == "alice" and u.received_at_unix_s == 1000.0
+    assert u.undone_told is not None and u.undone_told.prefs == [(1, 0)]
+    assert u.archived_iterations == [1]
+    assert [a.record.iteration for a in stored.archived_iterations] == [1]
+    assert stored.archived_iterations[0].undo_message_id == "u1"
+    assert stored.applied_message_ids == ["m1", "u1"]
+    assert [e["kind"] for e in store.log("e1")] == ["accepted", "undo"]
+    assert states[-1].phase == "awaiting_preference" and states[-1].iteration == 0
+    assert states[-1].judge == ["A", "B"] and "undone by alice" in states[-1].message
+
+    # the same undo again: a duplicate, nothing changes
+    ack, err = svc.handle_preference(undo_payload(message_id="u1"), key_expr=alice)
+    assert ack.accepted and ack.duplicate and store.load("e1") == stored
+    # the undone message again: refused (a new answer needs a new id)
+    ack, err = svc.handle_preference(payload(message_id="m1"), key_expr=alice)
+    assert not ack.accepted and err is not None and err.field == "message_id"
+    assert "undone" in err.problem and "new message_id" in err.fix
+    # the same answer as a new message: the learner is where the first answer took it
+    ack, err = svc.handle_preference(payload(message_id="m2"), key_expr=alice)
+    assert ack.accepted and svc.learner.state_dict() == told
+
+
+def test_undo_refusals_name_the_field_and_the_fix(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    svc, _ = service_for("e1")
+    ack, err = svc.handle_preference(undo_payload(message_id="u0"))
+    assert not ack.accepted and err is not None and err.field == "schema_name"
+    assert "no operator answer" in err.problem
+    ack, err = svc.handle_preference(undo_payload(message_id="u0", extra=1))
+    assert err is not None and err.field == "extra" and "undo" in err.fix
+    ack, err = svc.handle_preference(undo_payload(message_id="u0", schema_name="gaitpref.x"))
+    assert err is not None and err.field == "schema_name" and "gaitpref.undo" in err.fix
+    assert svc.handle_preference(payload(message_id="m1"))[0].accepted
+    ack, err = svc.handle_preference(undo_payload(message_id="u1", iteration=3))
+    assert err is not None and err.field == "iteration" and "iteration=0" in err.fix
+    ack, err = svc.handle_preference(undo_payload(message_id="m1"))  # a preference's id
+    assert err is not None and err.field == "message_id"
+    ack, err = svc.handle_preference(undo_payload(message_id="u2", operator="bob"),
+                                     key_expr=keys.preference_key("e1", "alice"))
+    assert err is not None and err.field == "operator"
+    # a gait of the next iteration on the robot: refused until its trial has ended
+    with svc._lock:
+        it1 = svc._propose()
+        svc._set_trial(0, trial_id="e1-i1-A-a0-x", trial_attempts=1)
+    ack, err = svc.handle_preference(undo_payload(message_id="u3"))
+    assert err is not None and err.field == "iteration" and "on the robot" in err.problem
+    assert "once that trial has ended" in err.fix
+    assert svc.record.current is not None and svc.record.current.iteration == it1.iteration
+    assert not svc.record.undos
