@@ -67,7 +67,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from itertools import combinations
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -76,7 +76,15 @@ from scipy.special import ndtr
 
 from services.learner.experiment_store import ExperimentStore, StaleRecordError
 from services.learner.linecospar import LineCoSparNLP
-from services.learner.replay import AskOp, LearnerOp, TellOp, replay_ops
+from services.learner.replay import (
+    AskOp,
+    LabelOp,
+    LearnerOp,
+    SuggestOp,
+    TellOp,
+    replay_ops,
+    replay_until_mismatch,
+)
 from shared import keys
 from shared.action_space import ActionSpace
 from shared.errors import BatchTimeoutError, InputError, ServiceUnavailableError
@@ -98,10 +106,14 @@ from shared.schemas.experiment import (
     ExperimentPhase,
     ExperimentRecord,
     ExperimentState,
+    FeedbackEntry,
     IterationRecord,
+    Label,
+    LearnerOpRecord,
     Preference,
     PreferenceAck,
     SlotState,
+    Suggestion,
     ToldFeedback,
     TrialRecord,
     Undo,
@@ -579,7 +591,9 @@ class ExperimentService:
         self._save(
             rec.model_copy(
                 update={"iterations": [*rec.iterations, it],
-                        "learner_state": learner.state_dict()}
+                        "learner_state": learner.state_dict(),
+                        "learner_ops": [*rec.ops(),
+                                        LearnerOpRecord(op="ask", iteration=it.iteration)]}
             ),
             "proposed",
         )
@@ -1063,6 +1077,9 @@ class ExperimentService:
             if isinstance(msg, Undo):
                 with self._lock:
                     return self._handle_undo(msg, now), None
+            if isinstance(msg, (Label, Suggestion)):
+                with self._lock:
+                    return self._handle_feedback(msg, now), None
             pref = msg
             assert iteration is not None
             with self._lock:
@@ -1132,16 +1149,23 @@ class ExperimentService:
         return history[-1] if history else None
 
     def _undo(self, undo: Undo, now: float) -> UndoEntry:
-        """Undo the last operator answer (called with the lock held).
+        """Undo the last operator entry: a preference, a label or a suggestion (called with the
+        lock held).
 
-        Semantics: the last iteration ``j`` answered by an operator goes back to
-        ``awaiting_preference`` (its gaits and trials stay: only its answer is taken back);
-        every later iteration (the next batch, proposed when ``j`` was told, and any told
-        automatically since) is archived in :attr:`ExperimentRecord.archived_iterations`,
-        its solves and pre-solves cancelled. The learner is replayed from its initial state
-        through the log of iterations ``< j`` and asks for ``j``'s batch again: exactly the
-        state it had awaiting ``j``'s answer (the replay checks each batch equals the
-        recorded one). Refused while a gait of a later iteration is on the robot.
+        Semantics:
+
+        * the learner is rebuilt as a replay of its ordered op log (ask, tell, label,
+          suggest) from its initial state, without the undone entry: exactly the state it
+          would have had, the replay checking every batch it proposes again;
+        * a *preference* of iteration ``j``: ``j`` goes back to ``awaiting_preference`` (its
+          gaits and trials stay: only its answer is taken back) and every later iteration
+          (the next batch, proposed when ``j`` was told, and any told automatically since) is
+          archived in :attr:`ExperimentRecord.archived_iterations`, its solves and
+          pre-solves cancelled;
+        * a *label* or *suggestion*: it is marked undone (``undone_by``); a batch proposed
+          after it that the learner no longer proposes without it is archived likewise and
+          proposed again;
+        * refused while a gait of an iteration to archive is on the robot.
 
         Raises:
             PreferenceRejectedError: nothing to undo, not the iteration the operator meant, a
@@ -1156,69 +1180,262 @@ class ExperimentService:
         if rec.status == "finished":
             raise PreferenceRejectedError("schema_name", "the experiment is finished: nothing "
                                           "can be undone", "start a new experiment")
-        answered = [it for it in rec.iterations if it.phase == "told" and it.preference]
-        if not answered:
+        ops = rec.ops()
+        last = next((i for i in range(len(ops) - 1, -1, -1) if self._by_operator(rec, ops[i])),
+                    None)
+        if last is None:
             raise PreferenceRejectedError(
                 "schema_name", "there is no operator answer to undo",
-                "send an undo only after an accepted preference")
-        target = answered[-1]
-        j = target.iteration
-        if undo.iteration is not None and undo.iteration != j:
+                "send an undo only after an accepted preference, label or suggestion")
+        op = ops[last]
+        if undo.iteration is not None and undo.iteration != op.iteration:
             raise PreferenceRejectedError(
-                "iteration", f"is {undo.iteration} but the last answer is iteration {j}'s",
-                f"send iteration={j} (or leave it out to undo the last answer)")
-        later = rec.iterations[j + 1:]
-        for it in later:
+                "iteration", f"is {undo.iteration} but the last answer is iteration "
+                f"{op.iteration}'s ({self._op_kind(op)})",
+                f"send iteration={op.iteration} (or leave it out to undo the last answer)")
+        asked_after = [o.iteration for o in ops[last + 1:] if o.op == "ask"]
+        for it in rec.iterations:
+            if it.iteration not in asked_after:
+                continue
             for t in it.trials:
                 if t.trial_id is not None and not t.trial_done:
                     raise PreferenceRejectedError(
                         "iteration", f"gait {t.slot} of iteration {it.iteration} is on the "
                         f"robot (trial {t.trial_id})",
                         "send the undo again once that trial has ended (or stop the robot)")
-        learner = replay_ops(self._initial_learner(rec), _ops_before(rec, j))
-        assert target.preference is not None
-        entry = UndoEntry(
-            message_id=undo.message_id, operator=undo.operator, reason=undo.reason,
-            received_at_unix_s=now, undone_kind="preference",
-            undone_message_id=target.preference.message_id, undone_iteration=j,
-            undone_preference=target.preference, undone_told=target.told,
-            undone_a_star=target.a_star, archived_iterations=[it.iteration for it in later],
-        )
-        reopened = target.model_copy(update={
-            "phase": "awaiting_preference", "preference": None, "told": None,
-            "a_star": None, "a_star_mean": None, "told_at_unix_s": None,
-            "preference_received_at_unix_s": None, "awaiting_since_unix_s": now,
-        })
+        initial = self._initial_learner(rec)
+        upd: dict[str, Any] = {}
+        if op.op == "tell":  # an iteration's answer: it awaits its answer again
+            j = op.iteration
+            target = rec.iterations[j]
+            assert target.preference is not None
+            kept = ops[:last]
+            learner = replay_ops(initial, [self._replay_op(rec, o) for o in kept])
+            entry = UndoEntry(
+                message_id=undo.message_id, operator=undo.operator, reason=undo.reason,
+                received_at_unix_s=now, undone_kind="preference",
+                undone_message_id=target.preference.message_id, undone_iteration=j,
+                undone_preference=target.preference, undone_told=target.told,
+                undone_a_star=target.a_star,
+                archived_iterations=[it.iteration for it in rec.iterations[j + 1:]],
+            )
+            reopened = target.model_copy(update={
+                "phase": "awaiting_preference", "preference": None, "told": None,
+                "a_star": None, "a_star_mean": None, "told_at_unix_s": None,
+                "preference_received_at_unix_s": None, "awaiting_since_unix_s": now,
+            })
+            keep_iterations = [*rec.iterations[:j], reopened]
+            archive = rec.iterations[j + 1:]
+            phase: ExperimentPhase = "awaiting_preference"
+            message = self._prompt_message(reopened)
+        else:  # a label or a suggestion: replayed without it
+            fb = next(f for f in rec.feedback if f.message_id == op.message_id)
+            rest = [*ops[:last], *ops[last + 1:]]
+            learner, stop_at = replay_until_mismatch(
+                initial, [self._replay_op(rec, o) for o in rest])
+            cut = len(rec.iterations)
+            if stop_at is not None:  # a later batch changed: archived and proposed again
+                cut = rest[stop_at].iteration
+                rest = rest[:stop_at]
+            keep_iterations = list(rec.iterations[:cut])
+            archive = rec.iterations[cut:]
+            kept = rest
+            entry = UndoEntry(
+                message_id=undo.message_id, operator=undo.operator, reason=undo.reason,
+                received_at_unix_s=now, undone_kind=fb.kind, undone_message_id=fb.message_id,
+                undone_iteration=fb.iteration,
+                archived_iterations=[it.iteration for it in archive],
+            )
+            upd["feedback"] = [f.model_copy(update={"undone_by": undo.message_id})
+                               if f.message_id == fb.message_id else f for f in rec.feedback]
+            cur = keep_iterations[-1] if keep_iterations else None
+            phase = self._phase if not archive else "proposing"
+            if cur is not None and cur.phase == "awaiting_preference":
+                phase = "awaiting_preference"
+            message = (self._prompt_message(cur) if phase == "awaiting_preference" and cur
+                       else f"{fb.kind} of gait {fb.slot} (iteration {fb.iteration}) undone")
         archived = [ArchivedIteration(record=it, archived_at_unix_s=now,
-                                      undo_message_id=undo.message_id) for it in later]
+                                      undo_message_id=undo.message_id) for it in archive]
         self._save(
             rec.model_copy(update={
-                "iterations": [*rec.iterations[:j], reopened],
+                **upd,
+                "iterations": keep_iterations,
                 "learner_state": learner.state_dict(),
+                "learner_ops": list(kept),
                 "applied_message_ids": [*rec.applied_message_ids, undo.message_id],
                 "undos": [*rec.undos, entry],
                 "archived_iterations": [*rec.archived_iterations, *archived],
             }),
             log_entries=[{
                 "kind": "undo", "t_unix_s": now, "message_id": undo.message_id,
-                "operator": undo.operator, "reason": undo.reason, "iteration": j,
+                "operator": undo.operator, "reason": undo.reason,
+                "undone_kind": entry.undone_kind, "iteration": entry.undone_iteration,
                 "undone_message_id": entry.undone_message_id,
                 "archived_iterations": entry.archived_iterations,
             }],
         )
         self._learner = learner
-        self._abandon.set()
+        if archive:
+            self._abandon.set()
         self._cancel_presolves()
-        self._phase = "awaiting_preference"
-        log.info("experiment %s: iteration %d's answer undone by %s (%s); iterations %s "
-                 "archived", self.experiment_id, j, undo.operator or "an operator",
-                 undo.message_id, entry.archived_iterations)
+        self._phase = phase
+        log.info("experiment %s: %s of iteration %d undone by %s (%s); iterations %s "
+                 "archived", self.experiment_id, entry.undone_kind, entry.undone_iteration,
+                 undo.operator or "an operator", undo.message_id, entry.archived_iterations)
         if self._on_event is not None:
             self._on_event("undone", self.record)
-        self._publish(f"iteration {j}'s answer undone by {undo.operator or 'an operator'}; "
-                      + self._prompt_message(reopened))
-        self._request_presolve_plan()
+        who = undo.operator or "an operator"
+        self._publish(f"iteration {entry.undone_iteration}'s {entry.undone_kind} undone by "
+                      f"{who}; {message}")
+        if phase == "awaiting_preference":
+            self._request_presolve_plan()
         return entry
+
+    @staticmethod
+    def _by_operator(rec: ExperimentRecord, op: LearnerOpRecord) -> bool:
+        """Whether ``op`` is an operator's entry (a preference's tell, a label, a suggestion)."""
+        if op.op in ("label", "suggest"):
+            return True
+        return (op.op == "tell" and 0 <= op.iteration < len(rec.iterations)
+                and rec.iterations[op.iteration].preference is not None)
+
+    @staticmethod
+    def _op_kind(op: LearnerOpRecord) -> str:
+        return {"tell": "preference", "label": "label", "suggest": "suggestion"}.get(op.op,
+                                                                                  op.op)
+
+    def _replay_op(self, rec: ExperimentRecord, op: LearnerOpRecord) -> LearnerOp:
+        """The replayable operation of a logged one (its data from the record)."""
+        if op.op in ("label", "suggest"):
+            fb = next((f for f in rec.feedback if f.message_id == op.message_id), None)
+            if fb is None:
+                raise PreferenceRejectedError(
+                    "learner_ops", f"names {op.message_id!r}, which is not in the feedback",
+                    "the record is inconsistent: report it")
+            if fb.kind == "label":
+                assert fb.level is not None
+                return LabelOp(fb.action, fb.level)
+            assert fb.dimension is not None and fb.direction is not None
+            return SuggestOp(fb.action, self.learner.space.names.index(fb.dimension),
+                             fb.direction)
+        it = rec.iterations[op.iteration]
+        if op.op == "ask":
+            return AskOp(it.iteration, it.actions)
+        told = it.told
+        if told is None:
+            raise PreferenceRejectedError(
+                f"iterations[{it.iteration}].told", "is missing in the record",
+                "undo only in a record whose earlier iterations were told")
+        return TellOp(it.iteration, [(w, l) for w, l in told.prefs], told.failed,
+                      None if told.ties is None else [(a, b) for a, b in told.ties])
+
+    # ---- labels and suggestions ------------------------------------------------------------
+    def _handle_feedback(self, msg: Label | Suggestion, now: float) -> PreferenceAck:
+        """Apply (or acknowledge again) one :class:`Label` or :class:`Suggestion` (called with
+        the lock held): told to the learner (on a copy), stored, then adopted."""
+        rec = self.record
+        kind: Literal["label", "suggestion"] = (
+            "label" if isinstance(msg, Label) else "suggestion")
+        if msg.message_id in rec.applied_message_ids:
+            done = next((f for f in rec.feedback if f.message_id == msg.message_id), None)
+            if done is None or done.kind != kind or done.iteration != msg.iteration \
+                    or done.slot != msg.slot:
+                raise PreferenceRejectedError(
+                    "message_id", f"{msg.message_id!r} is already used for another message",
+                    "use a new message_id (send the same message again only to repeat it)")
+            if done.undone_by is not None:
+                raise PreferenceRejectedError(
+                    "message_id", f"{msg.message_id!r} was applied and then undone (undo "
+                    f"{done.undone_by!r})", "send it again as a new message (a new message_id)")
+            return PreferenceAck(
+                experiment_id=self.experiment_id, message_id=msg.message_id,
+                iteration=msg.iteration, accepted=True, duplicate=True, t_unix_s=now,
+            )
+        if msg.experiment_id != self.experiment_id:
+            raise PreferenceRejectedError(
+                "experiment_id", f"is {msg.experiment_id!r} but this is experiment "
+                f"{self.experiment_id!r}", f"set experiment_id={self.experiment_id!r}")
+        if rec.status == "finished":
+            raise PreferenceRejectedError("iteration", "the experiment is finished",
+                                          "start a new experiment")
+        cur = rec.current
+        allowed = [] if cur is None else [cur.iteration, cur.iteration - 1]
+        allowed = [i for i in allowed if i >= 0]
+        if msg.iteration not in allowed:
+            raise PreferenceRejectedError(
+                "iteration", f"is {msg.iteration}: only a gait of the current or the last "
+                f"iteration can be rated (iterations {allowed})",
+                f"send iteration={allowed[0] if allowed else 0} with a gait that walked")
+        it = rec.iterations[msg.iteration]
+        slots = [t.slot for t in it.trials]
+        if msg.slot not in slots:
+            raise PreferenceRejectedError(
+                "slot", f"slot {msg.slot} is not in iteration {it.iteration} (slots "
+                f"{', '.join(slots)})", f"use one of the slots that walked: "
+                f"{[t.slot for t in it.trials if t.walked]}")
+        t = it.trials[slot_index(msg.slot)]
+        if not t.walked:
+            raise PreferenceRejectedError(
+                "slot", f"gait {msg.slot} of iteration {it.iteration} has not walked "
+                f"({t.status})", "rate or suggest on a gait once it has walked")
+        learner = LineCoSparNLP.from_state(self.learner.state_dict())
+        neighbour: list[float] | None = None
+        try:
+            if isinstance(msg, Label):
+                learner.label(t.action, msg.level)  # type: ignore[attr-defined]
+                op = LearnerOpRecord(op="label", iteration=it.iteration,
+                                     message_id=msg.message_id)
+            else:
+                names = list(learner.space.names)
+                if msg.dimension not in names:
+                    raise PreferenceRejectedError(
+                        "dimension", f"is {msg.dimension!r}, not an action parameter",
+                        f"use one of {names}")
+                dim = names.index(msg.dimension)
+                got = learner.suggest(t.action, dim, msg.direction)  # type: ignore[attr-defined]
+                neighbour = [float(v) for v in got]
+                op = LearnerOpRecord(op="suggest", iteration=it.iteration,
+                                     message_id=msg.message_id)
+        except PreferenceRejectedError:
+            raise
+        except InputError as exc:
+            raise PreferenceRejectedError(exc.field, exc.problem, exc.fix) from exc
+        entry = FeedbackEntry(
+            kind=kind, message_id=msg.message_id, operator=msg.operator, reason=msg.reason,
+            received_at_unix_s=now, iteration=it.iteration, slot=msg.slot, action=t.action,
+            level=msg.level if isinstance(msg, Label) else None,
+            dimension=msg.dimension if isinstance(msg, Suggestion) else None,
+            direction=msg.direction if isinstance(msg, Suggestion) else None,
+            neighbour=neighbour,
+        )
+        self._save(
+            rec.model_copy(update={
+                "learner_state": learner.state_dict(),
+                "learner_ops": [*rec.ops(), op],
+                "feedback": [*rec.feedback, entry],
+                "applied_message_ids": [*rec.applied_message_ids, msg.message_id],
+            }),
+            log_entries=[{"kind": kind, "t_unix_s": now, "message_id": msg.message_id,
+                          "operator": msg.operator, "iteration": it.iteration,
+                          "slot": msg.slot, "payload": msg.model_dump_json()}],
+        )
+        self._learner = learner
+        if self.record.current is not None and self.record.current.phase == \
+                "awaiting_preference":
+            self._cancel_presolves()  # the possible next batches changed
+            self._request_presolve_plan()
+        if self._on_event is not None:
+            self._on_event(kind, self.record)
+        what = (f"label {msg.level}" if isinstance(msg, Label)
+                else f"suggestion {msg.dimension} {'+' if msg.direction > 0 else '-'}")
+        self._publish(f"{what} of gait {msg.slot} (iteration {it.iteration}) told"
+                      + (f" by {msg.operator}" if msg.operator else ""))
+        best = learner.best()
+        return PreferenceAck(
+            experiment_id=self.experiment_id, message_id=msg.message_id,
+            iteration=msg.iteration, accepted=True, a_star=[float(v) for v in best],
+            t_unix_s=now,
+        )
 
     def _initial_learner(self, rec: ExperimentRecord) -> LineCoSparNLP:
         """The learner before any feedback: the stored one, else (older records) a fresh one
@@ -1374,6 +1591,8 @@ class ExperimentService:
                     "iterations": [*rec.iterations[:-1], it],
                     "learner_state": learner.state_dict(),
                     "applied_message_ids": applied,
+                    "learner_ops": [*rec.ops(),
+                                    LearnerOpRecord(op="tell", iteration=cur.iteration)],
                 }
             ),
             log_entries=entries,
@@ -1676,12 +1895,16 @@ _FIXES = {
     "pairs": "send pairs as a list of {\"winner\": \"A\", \"loser\": \"B\"} with slot letters",
     "no_preference": "send no_preference=true (a JSON boolean, and no pairs) when neither gait "
                      "is better",
-    "schema_name": "set schema_name to 'gaitpref.preference' (or 'gaitpref.undo' to undo the "
-                   "last answer)",
+    "schema_name": "set schema_name to 'gaitpref.preference' (or 'gaitpref.undo', "
+                   "'gaitpref.label', 'gaitpref.suggestion')",
     "schema_version": "set schema_version to 1 (a JSON integer)",
     "message_id": "give a unique message_id (1..128 characters) or leave it out",
     "reason": "shorten the reason to at most 500 characters",
     "operator": "shorten the operator name to at most 128 characters",
+    "slot": "set slot to the slot letter (A, B, ...) of a gait that walked",
+    "level": "set level to an integer from 1 (bad) to 5 (good)",
+    "dimension": "set dimension to an action parameter's name (e.g. velocity_mps)",
+    "direction": "set direction to 1 (more) or -1 (less), a JSON integer",
 }
 
 #: Bytes of a rejected payload kept in the experiment's log (the rest is dropped; its length is
@@ -1795,7 +2018,9 @@ def _parse_preference(payload: bytes) -> Preference:
 
 
 #: Messages accepted on the preference keys besides :class:`Preference`, by ``schema_name``.
-_OTHER_MESSAGES: dict[str, type[Undo]] = {"gaitpref.undo": Undo}
+OperatorMessage = Preference | Undo | Label | Suggestion
+_OTHER_MESSAGES: dict[str, type[Undo] | type[Label] | type[Suggestion]] = {
+    "gaitpref.undo": Undo, "gaitpref.label": Label, "gaitpref.suggestion": Suggestion}
 
 
 def _schema_name_of(text: str) -> str | None:
@@ -1809,11 +2034,11 @@ def _schema_name_of(text: str) -> str | None:
     return name if isinstance(name, str) else None
 
 
-def _parse_message(payload: bytes, *, only_preference: bool = False) -> Preference | Undo:
+def _parse_message(payload: bytes, *, only_preference: bool = False) -> OperatorMessage:
     """Parse a message of the preference key (dispatched on ``schema_name``); raise
     :class:`PreferenceRejectedError` naming the field."""
     text = _precheck(payload)
-    model: type[Preference] | type[Undo] = Preference
+    model: type[OperatorMessage] = Preference
     if not only_preference:
         model = _OTHER_MESSAGES.get(_schema_name_of(text) or "", Preference)
     try:

@@ -123,6 +123,25 @@ def replay_ops(initial: LineCoSparNLP, ops: Iterable[LearnerOp]) -> LineCoSparNL
     return learner
 
 
+def replay_until_mismatch(initial: LineCoSparNLP, ops: Sequence[LearnerOp]
+                          ) -> tuple[LineCoSparNLP, int | None]:
+    """Replay ``ops`` until an ``ask`` proposes another batch than the log's.
+
+    Returns:
+        The learner after every op before that ``ask`` (all of them when none differs), and
+        the index of the differing ``ask`` in ``ops`` (None: the whole log replayed).
+    """
+    learner = LineCoSparNLP.from_state(initial.state_dict())
+    for k, op in enumerate(ops):
+        before = learner.state_dict() if isinstance(op, AskOp) else None
+        try:
+            learner = replay_ops(learner, [op])
+        except ReplayMismatchError:
+            assert before is not None
+            return LineCoSparNLP.from_state(before), k
+    return learner, None
+
+
 def ops_of_steps(steps: Iterable[ReplayStep], *, ask_next: bool = False,
                  next_actions: Sequence[Sequence[float]] | None = None,
                  next_iteration: int = -1) -> list[LearnerOp]:

@@ -161,6 +161,77 @@ class Undo(BaseModel):
         return v
 
 
+#: Ratings of the operator's ordinal scale: 1 (bad) .. 5 (good).
+LABEL_LEVELS = 5
+
+
+class Label(BaseModel):
+    """client -> service: an ordinal rating (1 bad .. 5 good) of one gait that walked.
+
+    The gait is named by its iteration (the current one, or the last one told) and slot; the
+    learner adds the rating with an ordinal-probit likelihood (learned thresholds). Sent on
+    the preference key like a :class:`Preference` (dispatched on ``schema_name``).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.label"] = "gaitpref.label"
+    schema_version: Literal[1] = 1
+    experiment_id: ExperimentId
+    iteration: Annotated[int, Field(ge=0, strict=True)]
+    slot: SlotLabel
+    level: Annotated[int, Field(ge=1, le=LABEL_LEVELS, strict=True)]
+    reason: Reason = ""
+    operator: Annotated[str, Field(max_length=128)] = ""
+    message_id: MessageId = Field(default_factory=_new_message_id)
+    sent_at_unix_s: float | None = None
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _version_not_bool(cls, v: object) -> object:
+        if isinstance(v, bool):
+            raise ValueError("Input should be 1 (a JSON integer, not a boolean)")
+        return v
+
+
+class Suggestion(BaseModel):
+    """client -> service: a coactive suggestion on one gait that walked ("a bit faster").
+
+    ``dimension`` names an action parameter (``ActionSpace.names``), ``direction`` is +1 (more)
+    or -1 (less): the learner takes it as a preference for the neighbour one grid step that way
+    (inside the space) over the walked gait. Sent on the preference key (``schema_name``).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_name: Literal["gaitpref.suggestion"] = "gaitpref.suggestion"
+    schema_version: Literal[1] = 1
+    experiment_id: ExperimentId
+    iteration: Annotated[int, Field(ge=0, strict=True)]
+    slot: SlotLabel
+    dimension: Annotated[str, Field(min_length=1, max_length=64)]
+    #: +1 (more of ``dimension``) or -1 (less).
+    direction: Annotated[int, Field(ge=-1, le=1, strict=True)]
+    reason: Reason = ""
+    operator: Annotated[str, Field(max_length=128)] = ""
+    message_id: MessageId = Field(default_factory=_new_message_id)
+    sent_at_unix_s: float | None = None
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _version_not_bool(cls, v: object) -> object:
+        if isinstance(v, bool):
+            raise ValueError("Input should be 1 (a JSON integer, not a boolean)")
+        return v
+
+    @field_validator("direction")
+    @classmethod
+    def _plus_or_minus_one(cls, v: int) -> int:
+        if v == 0:
+            raise ValueError("Input should be 1 (more) or -1 (less), not 0")
+        return v
+
+
 class ExperimentError(BaseModel):
     """service -> anyone: a rejected message; ``field`` is the offending field, ``fix`` what
     to send instead."""
@@ -481,6 +552,44 @@ class Turnaround(BaseModel):
     fully_presolved: bool
 
 
+class FeedbackEntry(BaseModel):
+    """One applied :class:`Label` or :class:`Suggestion` (kept after an undo, marked)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["label", "suggestion"]
+    message_id: str
+    operator: str = ""
+    reason: str = ""
+    received_at_unix_s: float
+    iteration: int
+    slot: SlotLabel
+    #: The walked gait's action [raw units].
+    action: Action
+    level: int | None = None
+    dimension: str | None = None
+    direction: int | None = None
+    #: The suggested neighbour (one grid step along ``dimension``) [raw units].
+    neighbour: Action | None = None
+    #: The :class:`Undo` that took it back (None: in force).
+    undone_by: str | None = None
+
+
+LearnerOpKind = Literal["ask", "tell", "label", "suggest"]
+
+
+class LearnerOpRecord(BaseModel):
+    """One operation of the learner's ordered log (what an undo replays): ``ask``/``tell`` of
+    ``iteration`` (the batch and the feedback are in its :class:`IterationRecord`), or a
+    ``label``/``suggest`` (its :class:`FeedbackEntry`, by ``message_id``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    op: LearnerOpKind
+    iteration: int
+    message_id: str | None = None
+
+
 class ArchivedIteration(BaseModel):
     """An iteration taken off the record's line by an undo (kept for the audit trail)."""
 
@@ -501,7 +610,8 @@ class UndoEntry(BaseModel):
     operator: str = ""
     reason: str = ""
     received_at_unix_s: float
-    #: What was undone (``preference``: an iteration's operator answer).
+    #: What was undone (``preference``: an iteration's operator answer; ``label``,
+    #: ``suggestion``: a :class:`FeedbackEntry`).
     undone_kind: Literal["preference", "label", "suggestion"] = "preference"
     undone_message_id: str
     undone_iteration: int
@@ -538,6 +648,11 @@ class ExperimentRecord(BaseModel):
     initial_learner_state: dict[str, Any] | None = None
     #: Every applied :class:`Undo`, oldest first.
     undos: list[UndoEntry] = Field(default_factory=list)
+    #: Every applied :class:`Label` and :class:`Suggestion`, oldest first.
+    feedback: list[FeedbackEntry] = Field(default_factory=list)
+    #: The learner's operations in order (None in older records: each iteration's ask then
+    #: tell, see :func:`learner_ops`).
+    learner_ops: list[LearnerOpRecord] | None = None
     #: Iterations archived by undos, oldest first.
     archived_iterations: list[ArchivedIteration] = Field(default_factory=list)
 
@@ -552,6 +667,18 @@ class ExperimentRecord(BaseModel):
     @property
     def a_star_history(self) -> list[list[float]]:
         return [it.a_star for it in self.iterations if it.a_star is not None]
+
+    def ops(self) -> list[LearnerOpRecord]:
+        """The learner's ordered operations (:attr:`learner_ops`, or for an older record each
+        iteration's ask and, once told, its tell)."""
+        if self.learner_ops is not None:
+            return list(self.learner_ops)
+        out: list[LearnerOpRecord] = []
+        for it in self.iterations:
+            out.append(LearnerOpRecord(op="ask", iteration=it.iteration))
+            if it.phase == "told":
+                out.append(LearnerOpRecord(op="tell", iteration=it.iteration))
+        return out
 
     def turnarounds(self) -> list[Turnaround]:
         """Per operator answer followed by a batch that sent a gait command: how long the
@@ -577,6 +704,8 @@ class ExperimentRecord(BaseModel):
 JSON_SCHEMAS: tuple[type[BaseModel], ...] = (
     Preference,
     Undo,
+    Label,
+    Suggestion,
     PreferenceAck,
     ExperimentError,
     ExperimentState,
