@@ -228,11 +228,18 @@ class ExperimentStore:
         Raises:
             LostRecordError: the experiment existed (:meth:`existed`) but its record is gone.
         """
-        raw = self._call(lambda: self.client.get(self.record_key(experiment_id)), "load")
+        def get() -> Any:
+            return self._call(lambda: self.client.get(self.record_key(experiment_id)), "load")
+
+        raw = get()
         if raw is None:
-            if self.existed(experiment_id):
+            if not self.existed(experiment_id):
+                return None
+            # created between the two reads (the record and its index entry are written in one
+            # transaction): read once more before calling it lost
+            raw = get()
+            if raw is None:
                 raise self._lost(experiment_id, "at load")
-            return None
         return ExperimentRecord.model_validate_json(raw)
 
     def ids(self) -> list[str]:
@@ -298,7 +305,7 @@ class ExperimentStore:
         self._call(lambda: self.client.rpush(self.log_key(experiment_id), text), "log")
 
     def delete(self, experiment_id: str) -> None:
-        """Remove an experiment and its log."""
+        """Remove an experiment, its log and its recorded telemetry."""
 
         def drop() -> None:
             pipe = self.client.pipeline()
@@ -307,6 +314,7 @@ class ExperimentStore:
             pipe.execute()
 
         self._call(drop, "delete")
+        self.delete_telemetry(experiment_id)
 
     # ---- recorded telemetry (services/learner/telemetry_recorder.py) -----------------------
     def telemetry_index_key(self, experiment_id: str) -> str:

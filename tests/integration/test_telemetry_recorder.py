@@ -133,7 +133,7 @@ def test_the_recorders_frame_cap_holds(
     rec = load_recorded(store, eid)[tid]
     assert rec.n == 40
     assert np.min(np.diff(rec.t_s)) >= 0.02 - 1e-4
-    store.delete_telemetry(eid)
+    store.delete(eid)  # an experiment deleted takes its recorded telemetry along
     assert load_recorded(store, eid) == {}
 
 
