@@ -40,7 +40,7 @@ def report(
         redis_url, store = redis.url, ExperimentStore.from_settings(redis)
     else:
         store = ExperimentStore.from_url(redis_url)
-    # SMEMBERS first: the read-only operator user may not SISMEMBER (load's lost-record check)
+    # the index first: an unknown id is a usage error, not a lost record
     record = store.load(experiment) if experiment in store.ids() else None
     if record is None:
         raise InputError("--experiment", f"no experiment {experiment!r} in {redis_url}",

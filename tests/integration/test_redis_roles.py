@@ -129,6 +129,9 @@ def test_operator_reads_records_only_and_healthcheck_only_pings(acl_redis: Redis
     assert operator.get(f"{keys.EXPERIMENT_RECORD_PREFIX}:e1") == b"{}"
     assert operator.lrange(f"{keys.EXPERIMENT_RECORD_PREFIX}:e1:log", 0, -1) == [b"x"]
     assert operator.smembers(keys.EXPERIMENT_INDEX_KEY) == {b"e1"}
+    # the store's checks of a missing record (gaitpref experiment show / report of a bad id)
+    assert operator.sismember(keys.EXPERIMENT_INDEX_KEY, "e2") == 0
+    assert operator.llen(f"{keys.EXPERIMENT_RECORD_PREFIX}:e1:log") == 1
     broker = role(server, "operator", db=0)
     for forbidden in (
         lambda: operator.set(f"{keys.EXPERIMENT_RECORD_PREFIX}:e1", "forged"),
