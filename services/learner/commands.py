@@ -6,6 +6,10 @@
   again with the same id to resume);
 * ``gaitpref prefer --experiment EXP --iteration I --winner A|B|none``: the operator's client,
   publishes one preference and waits for the service's acknowledgement;
+* ``gaitpref undo --experiment EXP [--iteration I]``: undo the last answer (preference, label
+  or suggestion); ``gaitpref label --experiment EXP --iteration I --slot A --level 1..5``: an
+  ordinal rating of a walked gait; ``gaitpref suggest --experiment EXP --iteration I --slot A
+  --dimension velocity_mps --direction +1|-1``: a coactive suggestion (same key, same acks);
 * ``gaitpref experiment show --id EXP``: the stored record (iterations, preferences, a*);
 * ``gaitpref experiment list`` / ``status [ID ...]``: every stored experiment in one line
   (status, iterations told, current iteration and phase, a*), and per experiment its robot,
@@ -432,6 +436,119 @@ def prefer(
         raise InputError(err.field, err.problem, err.fix)
 
 
+ConnectOption = Annotated[
+    list[str] | None,
+    typer.Option("--connect", help="zenoh endpoint (repeat; default: the experiment settings')"),
+]
+
+
+def _send_operator_message(make: Any, *, connect: list[str] | None, operator: str,
+                           timeout_s: float, wait_s: float = 0.0,
+                           iteration: int | None = None) -> None:
+    """Open a session as the operator, send ``make(operator)``'s message, print the ack (a
+    rejection raises with the service's field and fix)."""
+    from services.learner.experiment_node import ExperimentClient
+    from services.learner.experiment_settings import ExperimentSettings
+    from services.learner.operator_client import send_message
+    from shared.transport import open_session
+
+    zs = build_settings(ExperimentSettings, given(zenoh={"connect": connect})).zenoh
+    as_operator = _operator_identity(zs, operator)  # its own preference/<operator> key
+    msg = make(as_operator or "")
+    with open_session(zs) as session, \
+            ExperimentClient(session, msg.experiment_id, operator=as_operator) as client:
+        if wait_s > 0 and iteration is not None:
+            _wait_for_prompt(client, iteration, wait_s=wait_s)
+        ack = send_message(client, msg, timeout_s=timeout_s)
+    typer.echo(ack.model_dump_json(indent=2))
+    if not ack.accepted:
+        err = ack.error
+        assert err is not None
+        raise InputError(err.field, err.problem, err.fix)
+
+
+def undo(
+    experiment: Annotated[str, typer.Option("--experiment", help="experiment id")],
+    iteration: Annotated[
+        int | None,
+        typer.Option("--iteration", min=0, help="the iteration whose answer you mean to undo "
+                     "(a guard: refused if the last answer is another one's)"),
+    ] = None,
+    reason: Annotated[str, typer.Option("--reason", help="why (kept with the record)")] = "",
+    operator: Annotated[str, typer.Option("--operator", help="who undoes")] = "",
+    connect: ConnectOption = None,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", min=0.1)] = 10.0,
+) -> None:
+    """Undo the last answer (preference, label or suggestion) of a running experiment.
+
+    The learner is rebuilt exactly as a replay of its log without that answer; the record keeps
+    the undone answer and the undo (who, when, why). An iteration's preference undone after
+    the next batch was proposed: that batch is archived, the iteration awaits its answer again.
+    """
+    from shared.schemas.experiment import Undo
+
+    _send_operator_message(
+        lambda who: Undo(experiment_id=experiment, iteration=iteration, reason=reason,
+                         operator=who),
+        connect=connect, operator=operator, timeout_s=timeout_s)
+
+
+def label(
+    experiment: Annotated[str, typer.Option("--experiment", help="experiment id")],
+    iteration: Annotated[int, typer.Option("--iteration", min=0,
+                                           help="the gait's iteration (current or last)")],
+    slot: Annotated[str, typer.Option("--slot", help="the gait's slot letter (A, B, ...)")],
+    level: Annotated[int, typer.Option("--level", min=1, max=5,
+                                       help="1 (bad) .. 5 (good)")],
+    reason: Annotated[str, typer.Option("--reason", help="why (kept with the record)")] = "",
+    operator: Annotated[str, typer.Option("--operator", help="who rates")] = "",
+    connect: ConnectOption = None,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", min=0.1)] = 10.0,
+) -> None:
+    """Rate a gait that walked on the ordinal scale 1 (bad) .. 5 (good)."""
+    from shared.schemas.experiment import Label
+
+    slot_ = _slot_option(slot)
+    _send_operator_message(
+        lambda who: Label(experiment_id=experiment, iteration=iteration, slot=slot_,
+                          level=level, reason=reason, operator=who),
+        connect=connect, operator=operator, timeout_s=timeout_s)
+
+
+def suggest(
+    experiment: Annotated[str, typer.Option("--experiment", help="experiment id")],
+    iteration: Annotated[int, typer.Option("--iteration", min=0,
+                                           help="the gait's iteration (current or last)")],
+    slot: Annotated[str, typer.Option("--slot", help="the gait's slot letter (A, B, ...)")],
+    dimension: Annotated[str, typer.Option("--dimension",
+                                           help="action parameter, e.g. velocity_mps")],
+    direction: Annotated[str, typer.Option("--direction", help="+1 (more) or -1 (less)")],
+    reason: Annotated[str, typer.Option("--reason", help="why (kept with the record)")] = "",
+    operator: Annotated[str, typer.Option("--operator", help="who suggests")] = "",
+    connect: ConnectOption = None,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", min=0.1)] = 10.0,
+) -> None:
+    """A coactive suggestion: this gait, one grid step more (+1) or less (-1) of a parameter
+    ("a bit faster"); the learner takes the neighbour as preferred to the walked gait."""
+    from shared.schemas.experiment import Suggestion
+
+    d = {"+1": 1, "1": 1, "+": 1, "-1": -1, "-": -1}.get(direction.strip())
+    if d is None:
+        raise InputError("--direction", f"is {direction!r}", "pass +1 (more) or -1 (less)")
+    slot_ = _slot_option(slot)
+    _send_operator_message(
+        lambda who: Suggestion(experiment_id=experiment, iteration=iteration, slot=slot_,
+                               dimension=dimension, direction=d, reason=reason, operator=who),
+        connect=connect, operator=operator, timeout_s=timeout_s)
+
+
+def _slot_option(slot: str) -> str:
+    s = slot.strip().upper()
+    if not (len(s) == 1 and s.isalpha()):
+        raise InputError("--slot", f"is {slot!r}", "pass a slot letter (A, B, ...)")
+    return s
+
+
 def _wait_for_prompt(client: Any, iteration: int, *, wait_s: float) -> None:
     """Block until the experiment asks for the preference of ``iteration`` (``prefer --wait-s``).
 
@@ -513,6 +630,9 @@ def register(app: typer.Typer) -> None:
     """Add ``gaitpref experiment ...``, ``gaitpref prefer`` and ``gaitpref operate``."""
     app.add_typer(experiment_app, name="experiment")
     app.command("prefer")(prefer)
+    app.command("undo")(undo)
+    app.command("label")(label)
+    app.command("suggest")(suggest)
     app.command("operate")(operate)
 
 

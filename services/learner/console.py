@@ -19,13 +19,16 @@ Three layers, one direction:
   :class:`OperatorConsole` (the Textual app: widgets, bindings, a worker thread per answer).
 
 Keys (:data:`KEYS`): ``a``...``p`` prefer that slot to the other gaits to judge, ``=`` no
-preference, ``space`` emergency stop (a priority binding: live whatever has focus), ``?`` help,
-``q`` quit. A new key is one :class:`KeySpec` in :data:`KEYS` and one ``action_<name>`` method.
+preference, ``u`` undo the last answer, ``1``...``5`` rate the gait just walked, ``<-``/``->``
+suggest it with a bit less/more of the chosen dimension (``tab`` cycles the dimension),
+``space`` emergency stop (a priority binding: live whatever has focus), ``?`` help, ``q`` quit.
+A new key is one :class:`KeySpec` in :data:`KEYS` and one ``action_<name>`` method.
 """
 
 from __future__ import annotations
 
 import collections
+import re
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -35,6 +38,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from shared import keys
+from shared.action_space import ActionSpace
 from shared.errors import InputError, ServiceUnavailableError
 from shared.robot_model import AmberParams
 from shared.schemas.bridge import (
@@ -47,10 +51,13 @@ from shared.schemas.bridge import (
 )
 from shared.schemas.experiment import (
     ExperimentState,
+    Label,
     Preference,
     PreferenceAck,
     PreferencePair,
     SlotState,
+    Suggestion,
+    Undo,
 )
 
 if TYPE_CHECKING:
@@ -88,6 +95,16 @@ KEYS: tuple[KeySpec, ...] = (
               f"prefer gait {k.upper()} to the other gaits to judge", show=k in "ab")
       for k in SLOT_KEYS),
     KeySpec("equals_sign", "no_preference", "no preference", "no preference between the gaits"),
+    KeySpec("u", "undo", "undo", "undo the last answer (preference, label or suggestion)"),
+    *(KeySpec(str(k), f"label({k})", f"label {k}",
+              f"rate the gait just walked {k} (1 bad .. 5 good)", show=k in (1, 5))
+      for k in range(1, 6)),
+    KeySpec("left", "suggest(-1)", "less", "suggest the gait just walked with a bit less of "
+            "the chosen dimension", priority=True),
+    KeySpec("right", "suggest(1)", "more", "suggest the gait just walked with a bit more of "
+            "the chosen dimension", priority=True),
+    KeySpec("tab", "next_dimension", "dimension", "choose the dimension of the suggestions "
+            "(cycles through the action parameters)", priority=True),
     KeySpec("space", "estop", "ESTOP", "emergency stop of the robot (always live)",
             priority=True),
     KeySpec("question_mark", "help", "help", "show or hide this help"),
@@ -98,15 +115,23 @@ KEYS: tuple[KeySpec, ...] = (
 def help_text(keys_: Sequence[KeySpec] = KEYS) -> str:
     """The help panel: every key and what it does."""
     def shown(spec: KeySpec) -> str:
-        return {"equals_sign": "=", "space": "space", "question_mark": "?"}.get(spec.key,
-                                                                                spec.key)
+        return {"equals_sign": "=", "space": "space", "question_mark": "?", "left": "<-",
+                "right": "->"}.get(spec.key, spec.key)
 
     slot_specs = [s for s in keys_ if s.action.startswith("prefer(")]
+    label_specs = [s for s in keys_ if s.action.startswith("label(")]
     lines = []
     if slot_specs:
         keys_range = f"{shown(slot_specs[0])} ... {shown(slot_specs[-1])}"
         lines.append(f"  {keys_range:<9}  prefer that slot to every other gait to judge")
-    lines += [f"  {shown(s):<9}  {s.help}" for s in keys_ if s not in slot_specs]
+    grouped = slot_specs + label_specs
+    for s in keys_:
+        if s in grouped:
+            if label_specs and s is label_specs[0]:
+                keys_range = f"{shown(label_specs[0])} ... {shown(label_specs[-1])}"
+                lines.append(f"  {keys_range:<9}  rate the gait just walked (1 bad .. 5 good)")
+            continue
+        lines.append(f"  {shown(s):<9}  {s.help}")
     lines.append("Every answer shows the experiment's acknowledgement or its rejection.")
     return "\n".join(lines)
 
@@ -141,6 +166,53 @@ def preference_for(
                       operator=operator, reason=reason)
 
 
+_TRIAL_ID = re.compile(r"-i(?P<iteration>\d+)-(?P<slot>[A-Z])-a\d+-[0-9a-f]+$")
+
+
+def gait_just_walked(model: ConsoleModel) -> tuple[int, str]:
+    """``(iteration, slot)`` of the last gait that walked (the newest walked trial summary of
+    this experiment, its trial id ``<experiment>-i<iteration>-<slot>-a<n>-<hex>``).
+
+    Raises:
+        InputError: no gait of this experiment has walked since the console started.
+    """
+    with model.lock:
+        summaries = list(model.summaries.values())
+    for summary in reversed(summaries):
+        if not summary.walked or not summary.trial_id.startswith(model.experiment_id + "-"):
+            continue
+        m = _TRIAL_ID.search(summary.trial_id)
+        if m is not None:
+            return int(m["iteration"]), m["slot"]
+    raise InputError("gait", "no gait has walked since the console started",
+                     "rate or suggest after a trial (or use gaitpref label / gaitpref suggest "
+                     "with --iteration and --slot)")
+
+
+def label_for(model: ConsoleModel, level: int, *, operator: str = "",
+              reason: str = "operator console") -> Label:
+    """The :class:`Label` a digit key sends: ``level`` for the gait just walked."""
+    iteration, slot = gait_just_walked(model)
+    return Label(experiment_id=model.experiment_id, iteration=iteration, slot=slot,
+                 level=level, operator=operator, reason=reason)
+
+
+def suggestion_for(model: ConsoleModel, direction: int, *, operator: str = "",
+                   reason: str = "operator console") -> Suggestion:
+    """The :class:`Suggestion` an arrow key sends: the gait just walked, a bit more (+1) or
+    less (-1) of the chosen dimension (:attr:`ConsoleModel.dimension`)."""
+    iteration, slot = gait_just_walked(model)
+    return Suggestion(experiment_id=model.experiment_id, iteration=iteration, slot=slot,
+                      dimension=model.dimension_name, direction=direction, operator=operator,
+                      reason=reason)
+
+
+def undo_for(model: ConsoleModel, *, operator: str = "",
+             reason: str = "operator console") -> Undo:
+    """The :class:`Undo` the ``u`` key sends (the last answer, whichever it is)."""
+    return Undo(experiment_id=model.experiment_id, operator=operator, reason=reason)
+
+
 def describe_preference(pref: Preference) -> str:
     if pref.no_preference:
         return f"iteration {pref.iteration}: no preference"
@@ -148,9 +220,12 @@ def describe_preference(pref: Preference) -> str:
                                                        for p in pref.pairs)
 
 
-def describe_ack(ack: PreferenceAck, pref: Preference | None = None) -> str:
+def describe_ack(ack: PreferenceAck, pref: Preference | Undo | Label | Suggestion | None = None
+                 ) -> str:
     """One line: the service's acknowledgement of an answer, or its rejection with the reason."""
-    what = describe_preference(pref) if pref is not None else f"iteration {ack.iteration}"
+    from services.learner.operator_client import describe_message
+
+    what = describe_message(pref) if pref is not None else f"iteration {ack.iteration}"
     if ack.accepted and ack.duplicate:
         return f"ack: {what} was already applied (duplicate, nothing changed)"
     if ack.accepted:
@@ -259,6 +334,10 @@ class ConsoleModel:
         self.robot_status: RobotStatus | None = None
         self.strip = TelemetryStrip()
         self.feedback: collections.deque[str] = collections.deque(maxlen=FEEDBACK_LINES)
+        #: Names of the action parameters (the paper's space) and the one the arrow keys
+        #: suggest on (``tab`` cycles).
+        self.dimension_names: tuple[str, ...] = ActionSpace.paper_default().names
+        self.dimension = 0
         #: Bumped by every change (the app redraws when it moved).
         self.version = 0
 
@@ -267,6 +346,17 @@ class ConsoleModel:
         d.move_to_end(key)
         while len(d) > MAX_TRIALS_KEPT:
             d.popitem(last=False)
+
+    @property
+    def dimension_name(self) -> str:
+        return self.dimension_names[self.dimension]
+
+    def next_dimension(self) -> str:
+        """Choose the next dimension for the suggestions (cycles); its name."""
+        with self.lock:
+            self.dimension = (self.dimension + 1) % len(self.dimension_names)
+            self.version += 1
+        return self.dimension_name
 
     def note(self, text: str) -> None:
         stamp = time.strftime("%H:%M:%S", time.localtime(self.clock()))
@@ -364,7 +454,7 @@ def header_text(model: ConsoleModel) -> str:
     else:
         ask = state.message or "no answer needed now"
     a_star = "" if state.a_star is None else f"  |  a* {_fmt_action(state.a_star)}"
-    return f"{line1}\n{ask}{a_star}"
+    return f"{line1}  |  suggest on {model.dimension_name} (tab)\n{ask}{a_star}"
 
 
 def strip_caption(model: ConsoleModel, running: str | None) -> str:
@@ -468,6 +558,12 @@ class ConsoleLink:
 
     def prefer(self, pref: Preference, *, timeout_s: float) -> PreferenceAck:
         return self.client.prefer(pref, timeout_s=timeout_s)
+
+    def send(self, msg: Undo | Label | Suggestion, *, timeout_s: float) -> PreferenceAck:
+        """Send an undo, a label or a suggestion on the preference key; its ack."""
+        from services.learner.operator_client import send_message
+
+        return send_message(self.client, msg, timeout_s=timeout_s)
 
 
 # ---- the app ----------------------------------------------------------------------------------
@@ -589,6 +685,41 @@ def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
                     model.note(f"no ack: {exc}")
                     return
                 model.note(describe_ack(ack, pref))
+
+            self.run_worker(send, thread=True, exit_on_error=False)
+
+        def action_undo(self) -> None:
+            self._send(lambda: undo_for(model, operator=operator))
+
+        def action_label(self, level: int) -> None:
+            self._send(lambda: label_for(model, int(level), operator=operator))
+
+        def action_suggest(self, direction: int) -> None:
+            self._send(lambda: suggestion_for(model, int(direction), operator=operator))
+
+        def action_next_dimension(self) -> None:
+            model.note(f"suggestions now on {model.next_dimension()} (<- less, -> more)")
+            self.redraw()
+
+        def _send(self, build: Callable[[], Undo | Label | Suggestion]) -> None:
+            from services.learner.operator_client import describe_message
+
+            try:
+                msg = build()
+            except InputError as exc:
+                model.note(f"not sent: {exc}")
+                self.redraw()
+                return
+            model.note(f"sent: {describe_message(msg)}; waiting for the ack ...")
+            self.redraw()
+
+            def send() -> None:
+                try:
+                    ack = link.send(msg, timeout_s=ack_timeout_s)
+                except ServiceUnavailableError as exc:
+                    model.note(f"no ack: {exc}")
+                    return
+                model.note(describe_ack(ack, msg))
 
             self.run_worker(send, thread=True, exit_on_error=False)
 

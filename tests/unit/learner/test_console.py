@@ -205,3 +205,75 @@ def test_the_certificate_column_reads_the_verdict_when_the_state_carries_it() ->
     assert _certificate(SimpleNamespace(certified=True)) == "passed"  # type: ignore[arg-type]
     failed = SimpleNamespace(certified=False, certificate_failures=["min_normal_force_n: 2 N"])
     assert _certificate(failed) == "FAILED: min_normal_force_n: 2 N"  # type: ignore[arg-type]
+
+
+def walked_summary(trial_id: str, *, walked: bool = True) -> TrialSummary:
+    return TrialSummary(
+        robot_id="r1", model_id="m", trial_id=trial_id,
+        outcome="completed" if walked else "fell", walked=walked, fell=not walked,
+        steps_taken=4, duration_s=3.0, mean_forward_velocity_mps=0.5, mcot=0.2,
+        tracking_error_rms_rad=0.01, peak_impact_velocity_mps=0.4, frames_received=10,
+        frames_lost=0)
+
+
+def test_labels_and_suggestions_name_the_gait_just_walked() -> None:
+    from services.learner.console import gait_just_walked, label_for, suggestion_for, undo_for
+
+    model = ConsoleModel("e1", "r1")
+    with pytest.raises(InputError, match="gait: no gait has walked"):
+        label_for(model, 3)
+    model.on_summary(walked_summary("e1-i1-B-a0-00ff00ff00ff00ff"))
+    model.on_summary(walked_summary("e1-i2-A-a1-0123456789abcdef"))
+    model.on_summary(walked_summary("e1-i2-B-a0-0123456789abcdef", walked=False))  # fell
+    model.on_summary(walked_summary("other-i9-A-a0-0123456789abcdef"))  # another experiment
+    assert gait_just_walked(model) == (2, "A")
+    lab = label_for(model, 4, operator="alice")
+    assert (lab.iteration, lab.slot, lab.level, lab.operator) == (2, "A", 4, "alice")
+    assert model.dimension_name == "velocity_mps"
+    assert model.next_dimension() == "clearance_tau"
+    sug = suggestion_for(model, -1)
+    assert (sug.iteration, sug.slot, sug.dimension, sug.direction) == (2, "A",
+                                                                      "clearance_tau", -1)
+    for _ in range(4):
+        model.next_dimension()
+    assert model.dimension_name == "velocity_mps"  # cycles
+    assert undo_for(model, operator="alice").iteration is None
+    assert "suggest on velocity_mps" in header_text(model) or model.state is None
+    text = help_text()
+    for words in ("1 ... 5", "undo the last answer", "<-", "->", "tab"):
+        assert words in text
+
+
+def test_the_app_sends_undo_label_and_suggestion_keys() -> None:
+    model = ConsoleModel("e1", "r1")
+    link = MemoryLink(model)
+    sent: list[Any] = []
+
+    def send(msg: Any, *, timeout_s: float) -> PreferenceAck:
+        sent.append(msg)
+        return PreferenceAck(experiment_id="e1", message_id=msg.message_id, iteration=2,
+                             accepted=True, t_unix_s=1.0)
+
+    link.send = send  # type: ignore[attr-defined]
+    model.on_summary(walked_summary("e1-i2-B-a0-0123456789abcdef"))
+    app: Any = build_app(link, operator="alice", refresh_s=0.05)
+
+    async def drive() -> None:
+        async with app.run_test(size=(160, 48)) as pilot:
+            await pilot.pause(0.3)
+            for key in ("4", "tab", "right", "u"):
+                await pilot.press(key)
+                for _ in range(40):
+                    await pilot.pause(0.05)
+                    if key == "tab" or any("accepted" in line for line in
+                                           list(model.feedback)[-1:]):
+                        break
+
+    asyncio.run(drive())
+    kinds = [type(m).__name__ for m in sent]
+    assert kinds == ["Label", "Suggestion", "Undo"]
+    assert (sent[0].slot, sent[0].level, sent[0].operator) == ("B", 4, "alice")
+    assert (sent[1].dimension, sent[1].direction) == ("clearance_tau", 1)
+    lines = "\n".join(model.feedback)
+    assert "ack: undo the last answer accepted." in lines
+    assert "suggestions now on clearance_tau" in lines
