@@ -29,9 +29,12 @@ from shared.schemas.export import (
     ExperimentExport,
     ExportEntry,
     GaitEntry,
+    LabelEntry,
     PosteriorExport,
     PreferenceEntry,
+    SuggestionEntry,
     TrialEntry,
+    UndoExportEntry,
 )
 
 if TYPE_CHECKING:
@@ -123,6 +126,22 @@ def build_export(
                 mcot_planned=t.mcot_planned, presolved=t.presolved, trial_id=t.trial_id,
                 not_run_reason=t.not_run_reason, summary=t.summary,
             ))
+        for fb in record.feedback:
+            if fb.iteration != it.iteration:
+                continue
+            if fb.kind == "label":
+                assert fb.level is not None
+                entries.append(LabelEntry(
+                    iteration=fb.iteration, t_unix_s=fb.received_at_unix_s,
+                    message_id=fb.message_id, operator=fb.operator, reason=fb.reason,
+                    slot=fb.slot, action=fb.action, level=fb.level, undone_by=fb.undone_by))
+            else:
+                assert fb.dimension is not None and fb.direction is not None
+                entries.append(SuggestionEntry(
+                    iteration=fb.iteration, t_unix_s=fb.received_at_unix_s,
+                    message_id=fb.message_id, operator=fb.operator, reason=fb.reason,
+                    slot=fb.slot, action=fb.action, dimension=fb.dimension,
+                    direction=fb.direction, neighbour=fb.neighbour, undone_by=fb.undone_by))
         pref = it.preference
         if pref is not None:
             actions = it.actions
@@ -140,6 +159,16 @@ def build_export(
         if it.a_star is not None:
             entries.append(AStarEntry(iteration=it.iteration, t_unix_s=it.told_at_unix_s,
                                       action=it.a_star, posterior_mean=it.a_star_mean))
+    for u in record.undos:
+        undone = u.undone_preference
+        entries.append(UndoExportEntry(
+            iteration=u.undone_iteration, t_unix_s=u.received_at_unix_s,
+            message_id=u.message_id, operator=u.operator, reason=u.reason,
+            undone_kind=u.undone_kind, undone_message_id=u.undone_message_id,
+            undone_pairs=[] if undone is None else list(undone.pairs),
+            undone_no_preference=None if undone is None else undone.no_preference,
+            archived_iterations=u.archived_iterations,
+        ))
     return ExperimentExport(
         experiment_id=record.experiment_id, status=record.status, config=record.config,
         iterations_done=record.iterations_done, exported_at_unix_s=now_unix_s,

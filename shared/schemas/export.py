@@ -115,11 +115,59 @@ class AStarEntry(_Entry):
     posterior_mean: float | None = None
 
 
+class LabelEntry(_Entry):
+    """An operator's ordinal rating (1 bad .. 5 good) of a walked gait."""
+
+    kind: Literal["label"] = "label"
+    message_id: str
+    operator: str = ""
+    reason: str = ""
+    slot: SlotLabel
+    action: Action
+    level: int
+    #: The undo that took it back (None: in force).
+    undone_by: str | None = None
+
+
+class SuggestionEntry(_Entry):
+    """A coactive suggestion: the neighbour one grid step along ``dimension`` preferred to
+    the walked gait's ``action``."""
+
+    kind: Literal["suggestion"] = "suggestion"
+    message_id: str
+    operator: str = ""
+    reason: str = ""
+    slot: SlotLabel
+    action: Action
+    dimension: str
+    direction: int
+    neighbour: Action | None = None
+    undone_by: str | None = None
+
+
+class UndoExportEntry(_Entry):
+    """An applied undo (``iteration``: the undone entry's): who, when, what it took back and
+    the iterations it archived."""
+
+    kind: Literal["undo"] = "undo"
+    message_id: str
+    operator: str = ""
+    reason: str = ""
+    undone_kind: str
+    undone_message_id: str
+    #: The undone preference's pairs (a label or suggestion: its own entry, ``undone_by``).
+    undone_pairs: list[PreferencePair] = Field(default_factory=list)
+    undone_no_preference: bool | None = None
+    archived_iterations: list[int] = Field(default_factory=list)
+
+
 ExportEntry = Annotated[
-    GaitEntry | TrialEntry | PreferenceEntry | AutomaticEntry | AStarEntry,
+    GaitEntry | TrialEntry | PreferenceEntry | AutomaticEntry | AStarEntry | LabelEntry
+    | SuggestionEntry | UndoExportEntry,
     Field(discriminator="kind"),
 ]
-ENTRY_KINDS: tuple[str, ...] = ("gait", "trial", "preference", "automatic", "a_star")
+ENTRY_KINDS: tuple[str, ...] = ("gait", "trial", "preference", "automatic", "a_star", "label",
+                                "suggestion", "undo")
 
 
 class PosteriorExport(BaseModel):

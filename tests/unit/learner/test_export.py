@@ -171,3 +171,51 @@ def test_each_cached_gait_comes_once_before_its_first_trial(tmp_path: Path) -> N
     write_export(exp, path, fmt="npz")
     with np.load(path) as z:
         assert z["gait.x0"].shape == (2, 14) and z["gait.mcot"].tolist() == [0.3, 0.3]
+
+
+def test_labels_suggestions_and_undos_are_entries_and_npz_columns(tmp_path: Path) -> None:
+    from shared.schemas.experiment import FeedbackEntry, UndoEntry
+
+    rec = make_record()
+    a = rec.iterations[0].trials[1].action
+    nb = [a[0] + 0.05, *a[1:]]
+    undone_pref = Preference(experiment_id="x", iteration=1, operator="bob",
+                             pairs=[PreferencePair(winner="A", loser="B")])
+    rec = rec.model_copy(update={
+        "feedback": [
+            FeedbackEntry(kind="label", message_id="l1", operator="alice",
+                          received_at_unix_s=45.0, iteration=0, slot="B", action=a, level=4),
+            FeedbackEntry(kind="suggestion", message_id="s1", operator="alice",
+                          received_at_unix_s=46.0, iteration=0, slot="B", action=a,
+                          dimension="velocity_mps", direction=1, neighbour=nb,
+                          undone_by="u2"),
+        ],
+        "undos": [
+            UndoEntry(message_id="u1", operator="bob", reason="misclick",
+                      received_at_unix_s=150.0, undone_message_id=undone_pref.message_id,
+                      undone_iteration=1, undone_preference=undone_pref,
+                      archived_iterations=[2]),
+            UndoEntry(message_id="u2", operator="alice", received_at_unix_s=160.0,
+                      undone_kind="suggestion", undone_message_id="s1", undone_iteration=0),
+        ],
+    })
+    exp = build_export(rec, now_unix_s=1.0)
+    kinds = [e.kind for e in exp.entries]
+    assert kinds.index("label") < kinds.index("preference")  # within iteration 0, before it
+    (lab,) = exp.of_kind("label")
+    assert (lab.level, lab.slot, lab.operator, lab.undone_by) == (4, "B", "alice", None)
+    (sug,) = exp.of_kind("suggestion")
+    assert (sug.dimension, sug.direction, sug.neighbour, sug.undone_by) == (
+        "velocity_mps", 1, nb, "u2")
+    u1, u2 = exp.of_kind("undo")
+    assert (u1.operator, u1.reason, u1.undone_kind, u1.archived_iterations) == (
+        "bob", "misclick", "preference", [2])
+    assert [(p.winner, p.loser) for p in u1.undone_pairs] == [("A", "B")]
+    assert (u2.undone_kind, u2.undone_message_id) == ("suggestion", "s1")
+    path = tmp_path / "x.npz"
+    write_export(exp, path, fmt="npz")
+    with np.load(path) as z:
+        assert z["label.level"].tolist() == [4.0]
+        assert z["suggestion.neighbour"].shape == (1, 5)
+        assert z["undo.operator"].tolist() == ["bob", "alice"]
+        assert ExperimentExport.model_validate_json(str(z["export_json"])) == exp
