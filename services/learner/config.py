@@ -129,7 +129,7 @@ class LearnerConfig(BaseModel):
     thompson_temperature: Annotated[float, Field(gt=0.0)] = 0.2
     max_thompson_draws: Annotated[int, Field(ge=1)] = 50
     failed_lose_to_walking: bool = True
-    tie_weight: Annotated[float, Field(ge=0.0)] = 0.0
+    tie_weight: Annotated[float, Field(ge=0.0)] = 1.0
 
     @classmethod
     def paper(cls, space: ActionSpace | None = None, **overrides: object) -> LearnerConfig:

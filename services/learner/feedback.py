@@ -6,9 +6,11 @@ optimization failed (or that fell) as losing to the other gait of the iteration.
 
 Policy (:class:`FeedbackPolicy`):
 
-* a "no preference" between two gaits is recorded; by default it carries no likelihood term
-  (``tie_weight = 0``); ``tie_weight = w > 0`` adds ``w/2 log p(a > b) + w/2 log p(b > a)``,
-  which pulls the two utilities together;
+* a "no preference" between two gaits is recorded; with ``tie_weight = 0`` (this policy's
+  default, and the paper's) it carries no likelihood term; ``tie_weight = w > 0`` (the learner's
+  default configuration: 1) adds ``w/2 log p(a > b) + w/2 log p(b > a)`` (or Davidson's tie
+  likelihood, :class:`services.learner.likelihoods.DavidsonTie`), which pulls the two utilities
+  together;
 * ``failed_lose_to_walking`` (default on): every failed gait of the batch (``failed``: it fell
   or was aborted on the robot) loses to every walking gait of the batch; a preference for a
   failed gait over a walking one is then a contradiction and is rejected;
