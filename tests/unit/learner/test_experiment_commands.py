@@ -153,3 +153,34 @@ def test_operate_refuses_a_bad_experiment_id_or_operator(
     assert main(["operate", "--experiment", "e1", "--operator", "bob"]) == ExitStatus.USAGE
     err = capsys.readouterr().err
     assert "--operator:" in err and "operator-alice" in err
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["suggest", "--iteration", "0", "--slot", "A", "--dimension", "velocity_mps",
+          "--direction", "2"], "--direction"),
+        (["suggest", "--iteration", "0", "--slot", "AB", "--dimension", "velocity_mps",
+          "--direction", "-1"], "--slot"),
+        (["label", "--iteration", "0", "--slot", "7", "--level", "3"], "--slot"),
+    ],
+)
+def test_label_and_suggest_refuse_bad_arguments(
+    args: list[str], field: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main([args[0], "--experiment", "e1", *args[1:]])
+    assert code == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert f"{field}:" in err and "Fix:" in err
+
+
+def test_undo_refuses_an_operator_other_than_the_authenticated_one(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__MODE", "client")
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__USERNAME", "operator-alice")
+    monkeypatch.setenv("GAITPREF_EXPERIMENT_ZENOH__PASSWORD", "x")
+    code = main(["undo", "--experiment", "e1", "--operator", "bob"])
+    assert code == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "--operator:" in err and "operator-alice" in err
