@@ -392,7 +392,7 @@ class LineCoSparNLP:
         assert cov is not None
         cov = self.config.thompson_temperature * cov
         n_eff = min(n, S.shape[0])
-        if self.config.batch_rule == "eubo":
+        if self.config.batch_rule == "eubo" and n_eff >= 2:
             # the untempered posterior: EUBO values the real uncertainty
             idx = eubo_pair(mean, cov / self.config.thompson_temperature)
             if n_eff > 2:
