@@ -216,6 +216,8 @@ class _Solution:
     message: str
     iterations: int
     wall_time_s: float
+    #: CPU seconds of the same IPOPT runs (``cpu_clock``).
+    cpu_time_s: float = 0.0
 
 
 class GaitSolver:
@@ -648,6 +650,7 @@ class GaitSolver:
                 message=f"{coarse.message} (in the {n_coarse}-node start)",
                 iterations=coarse.iterations,
                 wall_time_s=coarse.wall_time_s,
+                cpu_time_s=coarse.cpu_time_s,
             )
         fine = self._run(self.initial_guess(a), p, None, progress)
         note = f"seeded directly after the {n_coarse}-node solve ended with {coarse.status}"
@@ -674,12 +677,13 @@ class GaitSolver:
                 args["lam_x0"] = lam_x
                 solver = self._warm
         self._forwarder.target = progress
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), self._cpu_clock()
         try:
             out = solver(**args)
         finally:
             self._forwarder.target = None
         wall = time.perf_counter() - t0
+        cpu = self._cpu_clock() - c0
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
         if status == "User_Requested_Stop":
@@ -696,6 +700,7 @@ class GaitSolver:
             message=_MESSAGES.get(status, status.replace("_", " ")),
             iterations=int(stats.get("iter_count", 0)),
             wall_time_s=wall,
+            cpu_time_s=cpu,
         )
 
     def max_violation(self, x: np.ndarray, p: np.ndarray) -> float:
@@ -753,6 +758,7 @@ class GaitSolver:
             message=message,
             iterations=sol.iterations,
             wall_time_s=sol.wall_time_s,
+            cpu_time_s=sol.cpu_time_s,
             max_violation=violation,
             alpha=parts["alpha"].tolist(),
             step_time_s=T,
@@ -788,6 +794,7 @@ def _chain(first: _Solution, second: _Solution, note: str) -> _Solution:
         message=f"{second.message} ({note})",
         iterations=first.iterations + second.iterations,
         wall_time_s=first.wall_time_s + second.wall_time_s,
+        cpu_time_s=first.cpu_time_s + second.cpu_time_s,
     )
 
 

@@ -320,7 +320,10 @@ class GaitResult(BezierGaitFields):
     status: str
     message: str
     iterations: int
+    #: Wall and CPU seconds of the IPOPT runs (all attempts); ``wall / cpu`` is the slowdown
+    #: the worker ran at (one thread: its share of a core is ``cpu / wall``). None: not measured.
     wall_time_s: float
+    cpu_time_s: float | None = None
     max_violation: float
     essential: EssentialValues
     mcot: float

@@ -2,10 +2,10 @@
 longer than its budget in wall time, but not in CPU time, succeeds; with the fixed wall-time
 cap (``GAITPREF_MAX_SLOWDOWN=1``) the same solve is a time-out, marked ``timed_out``.
 
-The budget is set from the CPU time of the same cold solve in this process (before the hogs
-start), so the test holds on a fast or a slow machine: 1.2 x the CPU seconds it needs, while
-:data:`HOGS` hogs on top of the worker leave it under half a core (its wall time 2-3 x its CPU
-time).
+The budget is calibrated on the loaded machine itself: a first worker, under the same hogs and
+with room to spare, solves the gait and reports its IPOPT wall and CPU seconds
+(``GaitResult.wall_time_s``, ``cpu_time_s``); the budget is their geometric mean, so the
+slowed solve's CPU time is below it and its wall time above it by the same factor.
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -21,9 +20,7 @@ import pytest
 
 from services.optimizer_worker.client import make_client_app, submit_batch
 from services.optimizer_worker.settings import WorkerSettings
-from services.optimizer_worker.solver import GaitSolver
 from shared.redis_client import RedisSettings
-from shared.robot_model import AmberParams
 from shared.schemas.gait import SolverOptions
 
 pytestmark = pytest.mark.integration
@@ -33,8 +30,9 @@ OPTIONS = SolverOptions(n_nodes=10, fine_n_nodes=None, certify=False)
 HARD = [0.6, 0.7, 0.05, -0.7, 0.25]
 #: Cold solves from the paper's seed, as in this process: no neighbour, no seed library.
 COLD = {"GAITPREF_SEED_LIBRARY": "false", "GAITPREF_MAX_WARM_START_DISTANCE": "0"}
-#: CPU hogs: twice the cores (at least 4), so the worker gets well under half a core.
-HOGS = max(4, 2 * (os.cpu_count() or 1))
+#: CPU hogs: three per core, each in its own session: the kernel's autogroup scheduling shares
+#: the CPU between sessions, and a worker runs in its own (the harness's process group).
+HOGS = 3 * (os.cpu_count() or 1)
 
 
 def _load() -> str:
@@ -47,7 +45,8 @@ def hogs() -> Iterator[Callable[[], None]]:
     procs: list[subprocess.Popen[bytes]] = []
 
     def start() -> None:
-        procs.extend(subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        procs.extend(subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                                      start_new_session=True)
                      for _ in range(HOGS))
 
     try:
@@ -58,46 +57,59 @@ def hogs() -> Iterator[Callable[[], None]]:
             p.wait()
 
 
-@pytest.mark.slow  # two workers and CPU hogs
+def _app(url: str) -> Any:
+    return make_client_app(WorkerSettings(redis=RedisSettings(url=url, retry_budget_s=5.0),
+                                          solver_options=OPTIONS))
+
+
+@pytest.mark.slow  # three workers and CPU hogs
 def test_a_slowed_worker_solves_past_its_wall_cap_and_a_wall_cap_times_out(
     redis_factory: Callable[..., Any], worker_factory: Callable[..., Any],
     hogs: Callable[[], None],
 ) -> None:
-    solver = GaitSolver(AmberParams(), OPTIONS)
-    t0 = time.process_time()
-    quiet = solver.solve(HARD)
-    cpu_s = time.process_time() - t0
-    assert quiet.success, quiet.message
-    budget_s = 1.2 * cpu_s  # (cpu_s also counts building the result: IPOPT's share is less)
-    url = redis_factory().url
-    base = {**COLD, "GAITPREF_SOLVE_TIME_LIMIT_S": f"{budget_s:.3f}"}
-    scaled = worker_factory(url, solver_options=OPTIONS,
-                            env={**base, "GAITPREF_MAX_SLOWDOWN": "10",
-                                 "GAITPREF_TASK_TIME_LIMIT_S": "100"})
-    app = make_client_app(WorkerSettings(redis=RedisSettings(url=url, retry_budget_s=5.0),
-                                         solver_options=OPTIONS))
     hogs()
-    time.sleep(2.0)
-    out = submit_batch([HARD], app=app).results(timeout_s=300)[0]
+    # 1. Calibration: a 60 s wall-clock cap, far more than the gait needs.
+    url = redis_factory().url
+    probe = worker_factory(url, solver_options=OPTIONS,
+                           env={**COLD, "GAITPREF_SOLVE_TIME_LIMIT_S": "60",
+                                "GAITPREF_MAX_SLOWDOWN": "1"})
+    ref = submit_batch([HARD], app=_app(url)).results(timeout_s=300)[0].result
+    probe.stop()
+    assert ref is not None and ref.success and ref.cpu_time_s is not None, ref
+    slowdown = ref.wall_time_s / ref.cpu_time_s
+    print(f"\ncalibration under {HOGS} hogs: IPOPT {ref.wall_time_s:.2f} s wall, "
+          f"{ref.cpu_time_s:.2f} s CPU: slowdown {slowdown:.2f} (load {_load()})")
+    # (its CPU time stretches too where vCPUs share a core: less than its wall time)
+    assert slowdown > 2.0, "the hogs did not slow the worker: no test"
+    budget_s = (ref.wall_time_s * ref.cpu_time_s) ** 0.5
+    task_limit_s = 10 * budget_s + 30
+
+    # 2. The CPU-time budget (bounded at 10 x in wall time): the gait is solved.
+    url = redis_factory().url
+    scaled = worker_factory(url, solver_options=OPTIONS, env={
+        **COLD, "GAITPREF_SOLVE_TIME_LIMIT_S": f"{budget_s:.3f}", "GAITPREF_MAX_SLOWDOWN": "10",
+        "GAITPREF_TASK_TIME_LIMIT_S": f"{task_limit_s:.1f}",
+        "GAITPREF_VISIBILITY_TIMEOUT_S": f"{task_limit_s + 30:.1f}",
+    })
+    out = submit_batch([HARD], app=_app(url)).results(timeout_s=300)[0]
+    scaled.stop()
     assert out.error is None and out.result is not None, out.error
     r = out.result
-    print(f"\nbudget {budget_s:.2f} s (CPU); slowed solve: {r.status}, IPOPT wall "
-          f"{r.wall_time_s:.2f} s (load {_load()})")
+    print(f"budget {budget_s:.2f} s (CPU): {r.status}, IPOPT {r.wall_time_s:.2f} s wall, "
+          f"{r.cpu_time_s or 0:.2f} s CPU (load {_load()})")
     assert r.success, f"{r.status}: {r.message}"
     assert not r.timed_out and not out.timed_out
-    assert r.iterations == quiet.iterations  # the same work
-    assert r.wall_time_s > budget_s, "the hogs did not slow the worker: no test"
+    assert r.iterations == ref.iterations  # the same work
+    assert r.wall_time_s > budget_s  # past what a wall-clock cap of the budget allows
 
-    # The fixed wall-time cap on the same loaded machine (its own Redis: an empty gait cache):
-    # the same gait is a time-out.
-    scaled.stop()
-    url2 = redis_factory().url
-    worker_factory(url2, solver_options=OPTIONS, env={**base, "GAITPREF_MAX_SLOWDOWN": "1"})
-    app2 = make_client_app(WorkerSettings(redis=RedisSettings(url=url2, retry_budget_s=5.0),
-                                          solver_options=OPTIONS))
-    capped = submit_batch([HARD], app=app2).results(timeout_s=300)[0]
+    # 3. The fixed wall-time cap of the same budget: the same gait is a time-out.
+    url = redis_factory().url
+    worker_factory(url, solver_options=OPTIONS, env={
+        **COLD, "GAITPREF_SOLVE_TIME_LIMIT_S": f"{budget_s:.3f}", "GAITPREF_MAX_SLOWDOWN": "1",
+    })
+    capped = submit_batch([HARD], app=_app(url)).results(timeout_s=300)[0]
     assert capped.error is None and capped.result is not None, capped.error
-    print(f"wall-capped solve: {capped.result.status} after {capped.result.wall_time_s:.2f} s "
+    print(f"wall-capped: {capped.result.status} after {capped.result.wall_time_s:.2f} s "
           f"(load {_load()})")
     assert not capped.result.success
     assert capped.result.status == "Maximum_WallTime_Exceeded"

@@ -59,6 +59,8 @@ def test_a_slowed_worker_solves_past_the_wall_cap_within_its_cpu_budget(solve_s:
     assert r.success, r.message
     assert not r.timed_out and not solve_timed_out(r)
     assert _slow_clock() - t0 > budget.max_wall_time_s  # on the slowed clock: past the cap
+    # its CPU seconds are reported (one thread: at most its wall seconds, real clock)
+    assert r.cpu_time_s is not None and 0 < r.cpu_time_s <= r.wall_time_s + 0.05
 
 
 def test_a_genuine_time_out_is_marked_as_such() -> None:
