@@ -35,7 +35,10 @@ of it; its wall time stretches by ``s`` while the work it does, and its CPU time
 the same gait converges within the same budget at any load up to ``k`` (its measured
 slowdown is ``wall / CPU`` time, continuously, with no calibration). A solve stopped by either
 bound is ``timed_out`` (status ``Maximum_CpuTime_Exceeded`` or ``Maximum_WallTime_Exceeded``):
-not a verdict on the action. ``k = 1`` (the default) is the fixed wall-time cap.
+not a verdict on the action. ``k = 1`` (the default) is the fixed wall-time cap. Where vCPUs
+share a physical core (SMT, a VM's steal time) CPU time itself stretches under contention
+(1.2-1.5 x on the 2-vCPU test machine, against 2-5 x in wall time), so the budget absorbs most
+of a slowdown, not all of it.
 
 IPOPT settings measured on this problem (see ``benchmarks/solve_bench.py``): the objective is
 scaled by 10 (the MCOT is ~0.06 while the constraints are O(1..100); unscaled, the monotone
