@@ -1382,7 +1382,7 @@ class ExperimentService:
         neighbour: list[float] | None = None
         try:
             if isinstance(msg, Label):
-                learner.label(t.action, msg.level)  # type: ignore[attr-defined]
+                learner.label(t.action, msg.level)
                 op = LearnerOpRecord(op="label", iteration=it.iteration,
                                      message_id=msg.message_id)
             else:
@@ -1392,7 +1392,7 @@ class ExperimentService:
                         "dimension", f"is {msg.dimension!r}, not an action parameter",
                         f"use one of {names}")
                 dim = names.index(msg.dimension)
-                got = learner.suggest(t.action, dim, msg.direction)  # type: ignore[attr-defined]
+                got = learner.suggest(t.action, dim, msg.direction)
                 neighbour = [float(v) for v in got]
                 op = LearnerOpRecord(op="suggest", iteration=it.iteration,
                                      message_id=msg.message_id)

@@ -17,6 +17,7 @@ random generator, round-trips through JSON (:meth:`LineCoSparNLP.to_json`,
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from typing import Any
@@ -35,6 +36,13 @@ from services.learner.line_search_space import (
     grid_line,
     isotropic_line,
     paper_line,
+)
+from services.learner.ordinal import (
+    N_LEVELS,
+    OrdinalLabels,
+    OrdinalTerm,
+    default_thresholds,
+    fit_thresholds,
 )
 from services.learner.preference_gp import Comparisons, LaplacePosterior, laplace_fit
 from services.learner.thompson import eubo_pair, self_sparring_batch
@@ -143,6 +151,12 @@ class LineCoSparNLP:
         #: Proposed gaits that were never walked: ``(action, "solve_failed" | "timed_out",
         #: iteration)``; bookkeeping only (the likelihood never sees them).
         self._not_walked: list[tuple[FloatArray, str, int]] = []
+        #: Ordinal labels ``(point, level)`` (:meth:`label`) and their learned thresholds.
+        self._labels: list[tuple[int, int]] = []
+        self._thresholds: FloatArray = self._prior_thresholds()
+        #: Points that joined the GP as a suggestion's neighbour and were never walked: never
+        #: ``a*`` (:meth:`suggest`).
+        self._virtual: set[int] = set()
 
     # ---- constructors ----------------------------------------------------------------------
     @classmethod
@@ -247,6 +261,23 @@ class LineCoSparNLP:
         return np.asarray(self._actions, dtype=float).reshape(-1, self.space.dim)
 
     def _comps(self) -> Comparisons:
+        comps = self._pairwise_comps()
+        if not self._labels:
+            return comps
+        term = OrdinalTerm(
+            labels=OrdinalLabels.from_pairs(self._labels, levels=N_LEVELS),
+            thresholds=self._thresholds, noise=self._label_noise())
+        return dataclasses.replace(comps, ordinal=term)
+
+    def _label_noise(self) -> float:
+        """The ordinal labels' noise [utility]: the preference link's."""
+        return float(self.config.preference_noise)
+
+    def _prior_thresholds(self) -> FloatArray:
+        """The thresholds' prior centre: evenly over +-1.5 prior sd of the utility."""
+        return default_thresholds(N_LEVELS, float(np.sqrt(self.config.signal_variance)))
+
+    def _pairwise_comps(self) -> Comparisons:
         pairs = [(w, l) for w, l, _, _ in self._comparisons]
         weights = [c for _, _, c, _ in self._comparisons]
         tw = self._policy.tie_weight
@@ -282,20 +313,34 @@ class LineCoSparNLP:
         return new if gap > z_min * np.sqrt(max(var, 0.0)) else old
 
     def _best_index(self, post: LaplacePosterior) -> int:
-        """``a*`` by ``best_rule`` (the anchor of the next lines)."""
+        """``a*`` by ``best_rule`` (the anchor of the next lines), among the walked points
+        (a suggestion's neighbour that was never walked is never ``a*``)."""
+        if self._virtual:
+            walked = np.array([i not in self._virtual for i in range(post.mean.size)])
+            if walked.any():
+                return self._best_among(post, walked)
+        return self._best_among(post, None)
+
+    def _best_among(self, post: LaplacePosterior, walked: npt.NDArray[np.bool_] | None
+                    ) -> int:
+        def masked(score: FloatArray) -> FloatArray:
+            return score if walked is None else np.where(walked, score, -np.inf)
+
         if self.config.best_rule == "lcb":
             sd = np.sqrt(np.clip(np.diag(post.covariance()), 0.0, None))
-            return int(np.argmax(post.mean - self.config.best_lcb_beta * sd))
+            return int(np.argmax(masked(post.mean - self.config.best_lcb_beta * sd)))
         if self.config.best_rule == "probable":
             # Sigma = L B^{-1} L^T = F F^T with F = L L_B^{-T}
             F = solve_triangular(post.chol_b, post.chol_k.T, lower=True).T
             rng = np.random.default_rng([self.random_seed, self._iteration])
             xi = rng.standard_normal((F.shape[1], self.config.best_draws))
             draws = post.mean[:, None] + F @ xi
+            if walked is not None:
+                draws[~walked] = -np.inf
             wins = np.bincount(np.argmax(draws, axis=0), minlength=post.mean.size)
             top = np.flatnonzero(wins == wins.max())
             return int(top[np.argmax(post.mean[top])])
-        return int(np.argmax(post.mean))
+        return int(np.argmax(masked(post.mean)))
 
     def _index_of(self, action: FloatArray) -> int | None:
         for i, a in enumerate(self._actions):
@@ -465,6 +510,7 @@ class LineCoSparNLP:
                 self._actions.append(a.copy())
                 self._failures.append(0)
                 j = len(self._actions) - 1
+            self._virtual.discard(j)  # a suggested neighbour, walked now
             local_to_global.append(j)
         for i in fb.failed:
             self._failures[local_to_global[i]] += 1
@@ -485,6 +531,88 @@ class LineCoSparNLP:
         self._iteration += 1
         self._refit()
 
+    def _point(self, action: Any, *, field: str) -> tuple[FloatArray, int]:
+        """``action`` checked and its point index (added as a point if new)."""
+        a = np.asarray(self.space.check(action, field=field), dtype=float)
+        if not self.space.is_on_grid(a):
+            raise InputError(field, f"{a.tolist()} is not on the action grid",
+                             "pass an action the learner proposed (a grid point)")
+        a = np.asarray(self.space.snap(a), dtype=float)
+        j = self._index_of(a)
+        if j is None:
+            self._actions.append(a.copy())
+            self._failures.append(0)
+            j = len(self._actions) - 1
+        return a, j
+
+    def label(self, action: Any, level: int) -> None:
+        """An ordinal label of an executed action: ``level`` in ``1..5`` (1 bad .. 5 good).
+
+        Ordinal-probit likelihood (Chu & Ghahramani 2005, :mod:`services.learner.ordinal`)
+        added to the preferences, thresholds learned (MAP at the posterior mode after each
+        label). May come while a batch is pending (the gait just walked): the pending batch is
+        kept.
+
+        Raises:
+            InputError: ``level`` outside ``1..5`` or ``action`` off the grid (state unchanged).
+        """
+        if isinstance(level, bool) or not isinstance(level, int | np.integer):
+            raise InputError("level", f"is {level!r}", f"pass an integer 1..{N_LEVELS}")
+        if not 1 <= int(level) <= N_LEVELS:
+            raise InputError("level", f"is {level}", f"rate the gait 1..{N_LEVELS}")
+        n_before = len(self._actions)
+        try:
+            _, j = self._point(action, field="action")
+        except InputError:
+            del self._actions[n_before:], self._failures[n_before:]
+            raise
+        self._virtual.discard(j)  # labelled: it was walked
+        self._labels.append((j, int(level)))
+        self._refit()
+
+    def suggest(self, action: Any, dimension: int, direction: int) -> FloatArray:
+        """A coactive suggestion on an executed action: one grid step along ``dimension``
+        (``direction`` +1 more, -1 less) would be better.
+
+        Told as a preference for that neighbour over the action (LineCoSpar's coactive
+        feedback). The neighbour joins the GP's points but is never ``a*`` until it is walked.
+
+        Returns:
+            The neighbour ``(dim,)`` [raw units].
+
+        Raises:
+            InputError: a bad dimension or direction, an action off the grid, or a neighbour
+                outside the space (state unchanged).
+        """
+        if isinstance(dimension, bool) or not 0 <= int(dimension) < self.space.dim:
+            raise InputError("dimension", f"is {dimension!r}",
+                             f"pass an index 0..{self.space.dim - 1} ({list(self.space.names)})")
+        if direction not in (1, -1) or isinstance(direction, bool):
+            raise InputError("direction", f"is {direction!r}", "pass +1 (more) or -1 (less)")
+        d = int(dimension)
+        a = np.asarray(self.space.check(action, field="action"), dtype=float)
+        nb = a.copy()
+        nb[d] += direction * float(self.space.discretization[d])
+        name = self.space.names[d]
+        if not self.space.contains(nb):
+            bound = "upper" if direction > 0 else "lower"
+            raise InputError("direction", f"{name} is at its {bound} bound ({a[d]:g}): the "
+                             "neighbour would leave the action space",
+                             "suggest the other direction or another dimension")
+        n_before = len(self._actions)
+        try:
+            _, j = self._point(a, field="action")
+            nb_arr, k = self._point(nb, field="neighbour")
+        except InputError:
+            del self._actions[n_before:], self._failures[n_before:]
+            raise
+        if k >= n_before:
+            self._virtual.add(k)
+        self._virtual.discard(j)
+        self._comparisons.append((k, j, 1.0, "suggestion"))
+        self._refit()
+        return nb_arr.copy()
+
     def _refit(self) -> None:
         """Hyperparameters (if configured), posterior, and the new ``a*``."""
         self._post = None
@@ -501,6 +629,14 @@ class LineCoSparNLP:
             )
             self._kernel = fit.kernel
         post = self._posterior()
+        if self._labels:  # the thresholds at the mode, then the posterior with them
+            labels = OrdinalLabels.from_pairs(self._labels, levels=N_LEVELS)
+            fit_b = fit_thresholds(post.mean, labels, self._label_noise(),
+                                   prior_thresholds=self._prior_thresholds(),
+                                   start=self._thresholds)
+            self._thresholds = fit_b.thresholds
+            self._post = None
+            post = self._posterior()
         new = self._best_index(post)
         self._recommended.append(self._recommend(post, new))
         self._best_history.append(new)
@@ -577,6 +713,11 @@ class LineCoSparNLP:
         }
         if self._known_infeasible.size:  # absent by default: the same state as before
             state["known_infeasible"] = self._known_infeasible.tolist()
+        if self._labels:  # absent until the first label (older states load)
+            state["labels"] = [[j, y] for j, y in self._labels]
+            state["thresholds"] = self._thresholds.tolist()
+        if self._virtual:  # absent until the first suggestion of an unwalked neighbour
+            state["virtual"] = sorted(self._virtual)
         if self._not_walked:  # absent until a solve fails or times out (older states load)
             state["not_walked"] = [
                 {"action": a.tolist(), "kind": kind, "iteration": it}
@@ -622,6 +763,10 @@ class LineCoSparNLP:
                 (np.asarray(r["action"], dtype=float), str(r["kind"]), int(r["iteration"]))
                 for r in state.get("not_walked", [])
             ]
+            obj._labels = [(int(j), int(y)) for j, y in state.get("labels", [])]
+            if "thresholds" in state:
+                obj._thresholds = np.asarray(state["thresholds"], dtype=float)
+            obj._virtual = {int(j) for j in state.get("virtual", [])}
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, InputError):
                 raise

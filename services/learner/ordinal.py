@@ -241,3 +241,13 @@ def fit_thresholds(
     ll, _ = threshold_gradient(f, labels, theta, noise)
     return ThresholdFit(thresholds=thresholds_of(theta), theta=theta, log_lik=ll,
                         converged=bool(res.success))
+
+
+@dataclass(frozen=True)
+class OrdinalTerm:
+    """The ordinal labels of a Laplace fit (:class:`~services.learner.preference_gp.Comparisons`
+    ``ordinal``): the labels, the thresholds and the label noise."""
+
+    labels: OrdinalLabels
+    thresholds: FloatArray
+    noise: float

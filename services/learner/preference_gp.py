@@ -28,6 +28,7 @@ import numpy.typing as npt
 from scipy.linalg import cho_solve, cholesky, solve_triangular
 
 from services.learner.likelihoods import Link
+from services.learner.ordinal import OrdinalTerm, ordinal_terms
 from shared.errors import InputError
 
 FloatArray = npt.NDArray[np.float64]
@@ -45,6 +46,8 @@ class Comparisons:
         is_tie: ``(m,)`` the term is a "no preference" between the two points, with the
             likelihood ``tie_term`` (``None``: no tie terms).
         tie_term: the tie likelihood (e.g. :class:`services.learner.likelihoods.DavidsonTie`).
+        ordinal: ordinal labels of the points (:class:`services.learner.ordinal.OrdinalTerm`,
+            ordinal-probit terms: a diagonal added to ``W``); ``None``: no labels.
     """
 
     winners: IntArray
@@ -52,6 +55,7 @@ class Comparisons:
     weights: FloatArray
     is_tie: npt.NDArray[np.bool_] | None = None
     tie_term: TieTerm | None = None
+    ordinal: OrdinalTerm | None = None
 
     @classmethod
     def from_pairs(
@@ -98,6 +102,8 @@ class Comparisons:
         for name, idx in (("winners", self.winners), ("losers", self.losers)):
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise InputError(name, f"index outside [0, {n})", "index the executed actions")
+        if self.ordinal is not None:
+            self.ordinal.labels.check(n)
 
 
 class TieTerm(Protocol):
@@ -162,6 +168,12 @@ def likelihood_terms(
     np.add.at(W, (comps.losers, comps.losers), wk)
     np.add.at(W, (comps.winners, comps.losers), -wk)
     np.add.at(W, (comps.losers, comps.winners), -wk)
+    if comps.ordinal is not None:  # ordinal labels: a diagonal of W
+        o = comps.ordinal
+        ll_o, g_o, w_o, _ = ordinal_terms(f, o.labels, o.thresholds, o.noise)
+        ll += ll_o
+        g += g_o
+        W[np.diag_indices(n)] += w_o
     return ll, g, W
 
 
@@ -272,11 +284,16 @@ def laplace_fit(
     L = cholesky(K, lower=True)
     f = np.zeros(n) if f0 is None else np.array(f0, dtype=float)
 
+    ordinal = comparisons.ordinal
+
     def psi(fv: FloatArray) -> tuple[float, FloatArray]:
         a = cho_solve((L, True), fv)
         z = _z(fv, comparisons, link.scale)
-        return 0.5 * float(fv @ a) - float(np.sum(comparisons.weights * _log_lik(
-            z, comparisons, link))), a
+        value = 0.5 * float(fv @ a) - float(np.sum(comparisons.weights * _log_lik(
+            z, comparisons, link)))
+        if ordinal is not None:
+            value -= ordinal_terms(fv, ordinal.labels, ordinal.thresholds, ordinal.noise)[0]
+        return value, a
 
     value, alpha = psi(f)
     converged = False
@@ -359,6 +376,11 @@ def log_evidence_gradient(
     u = np.zeros(n)
     np.add.at(u, wi, coef)
     np.add.at(u, li, -coef)
+    if comparisons.ordinal is not None:  # W_ii += -d2_i: dW_ii / df_i = -d3_i
+        o = comparisons.ordinal
+        _, _, _, d3o = ordinal_terms(f, o.labels, o.thresholds, o.noise, third=True)
+        assert d3o is not None
+        u += -0.5 * np.diag(Sigma) * (-d3o)
     q = solve_triangular(L, cho_solve((LB, True), L.T @ u), lower=True, trans="T")
     v = 0.5 * alpha + q
     grad = np.einsum("i,pij,j->p", v, dK, alpha) - 0.5 * np.einsum("ij,pij->p", R, dK)

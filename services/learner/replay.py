@@ -116,10 +116,9 @@ def replay_ops(initial: LineCoSparNLP, ops: Iterable[LearnerOp]) -> LineCoSparNL
             learner.tell(list(op.prefs), failed=list(op.failed),
                          ties=None if op.ties is None else list(op.ties), **extra)
         elif isinstance(op, LabelOp):
-            learner.label(list(op.action), int(op.level))  # type: ignore[attr-defined]
+            learner.label(list(op.action), int(op.level))
         else:
-            learner.suggest(  # type: ignore[attr-defined]
-                list(op.action), int(op.dimension), int(op.direction))
+            learner.suggest(list(op.action), int(op.dimension), int(op.direction))
     return learner
 
 

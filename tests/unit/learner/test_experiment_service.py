@@ -662,3 +662,109 @@ def test_undo_refusals_name_the_field_and_the_fix(
     assert "once that trial has ended" in err.fix
     assert svc.record.current is not None and svc.record.current.iteration == it1.iteration
     assert not svc.record.undos
+
+
+# ---- labels and suggestions -------------------------------------------------------------------
+
+
+def label_payload(**fields: Any) -> bytes:
+    base: dict[str, Any] = {"schema_name": "gaitpref.label", "experiment_id": "e1",
+                            "iteration": 0, "slot": "A", "level": 4}
+    base.update(fields)
+    return json.dumps({k: v for k, v in base.items() if v is not None}).encode()
+
+
+def suggestion_payload(**fields: Any) -> bytes:
+    base: dict[str, Any] = {"schema_name": "gaitpref.suggestion", "experiment_id": "e1",
+                            "iteration": 0, "slot": "B", "dimension": "step_length_m",
+                            "direction": 1}
+    base.update(fields)
+    return json.dumps({k: v for k, v in base.items() if v is not None}).encode()
+
+
+def _free_direction(action: list[float], d: int) -> int:
+    return 1 if action[d] + SPACE.discretization[d] <= SPACE.upper[d] + 1e-9 else -1
+
+
+def test_labels_and_suggestions_are_told_stored_and_undone_exactly(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    _, learner = seed_experiment(store, "e1", outcomes=["walked", "walked"])
+    awaiting = learner.state_dict()
+    svc, states = service_for("e1")
+    alice = keys.preference_key("e1", "alice")
+    b = svc.record.iterations[0].trials[1].action
+    step = _free_direction(b, 4)
+
+    ack, err = svc.handle_preference(label_payload(message_id="l1"), key_expr=alice)
+    assert ack.accepted and err is None and ack.a_star is not None
+    labelled = svc.learner.state_dict()
+    ack, err = svc.handle_preference(suggestion_payload(message_id="s1", direction=step),
+                                     key_expr=alice)
+    assert ack.accepted and err is None, err
+    # an independent learner told the same gives the same state
+    learner.label(svc.record.iterations[0].trials[0].action, 4)
+    assert labelled == learner.state_dict()
+    nb = learner.suggest(b, 4, step)
+    assert svc.learner.state_dict() == learner.state_dict()
+    rec = store.load("e1")
+    assert rec is not None and rec.learner_state == learner.state_dict()
+    assert [(f.kind, f.operator, f.slot) for f in rec.feedback] == [
+        ("label", "alice", "A"), ("suggestion", "alice", "B")]
+    assert rec.feedback[1].neighbour == nb.tolist()
+    assert [o.op for o in rec.ops()] == ["ask", "label", "suggest"]
+    assert [e["kind"] for e in store.log("e1")] == ["label", "suggestion"]
+    assert "suggestion step_length_m" in states[-1].message
+    assert rec.iterations[0].phase == "awaiting_preference"  # still awaiting its answer
+
+    # the same label again: a duplicate
+    ack, _ = svc.handle_preference(label_payload(message_id="l1"), key_expr=alice)
+    assert ack.accepted and ack.duplicate
+    # undo the suggestion (the last entry): exactly the labelled state, the prompt unchanged
+    ack, err = svc.handle_preference(undo_payload(message_id="u1"), key_expr=alice)
+    assert ack.accepted and err is None
+    assert svc.learner.state_dict() == labelled
+    rec = store.load("e1")
+    assert rec is not None and rec.undos[0].undone_kind == "suggestion"
+    assert rec.feedback[1].undone_by == "u1" and rec.feedback[0].undone_by is None
+    assert [o.op for o in rec.ops()] == ["ask", "label"]
+    assert svc.state().phase == "awaiting_preference"
+    # then the label: the learner awaiting the answer, as seeded
+    ack, _ = svc.handle_preference(undo_payload(message_id="u2"), key_expr=alice)
+    assert ack.accepted and svc.learner.state_dict() == awaiting
+    # the preference after that: told as usual
+    ack, _ = svc.handle_preference(payload(message_id="m1"), key_expr=alice)
+    assert ack.accepted
+
+
+def test_label_and_suggestion_refusals_name_the_field_and_the_fix(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    seed_experiment(store, "e1", outcomes=["walked", "fell"])
+    svc, _ = service_for("e1")
+    cases = [
+        (label_payload(level=6), "level", "1 (bad) to 5"),
+        (label_payload(level=True), "level", "1 (bad) to 5"),
+        (label_payload(iteration=3), "iteration", "iteration=0"),
+        (label_payload(slot="C"), "slot", "['A']"),
+        (label_payload(slot="B"), "slot", "once it has walked"),  # B fell
+        (suggestion_payload(slot="A", dimension="speed"), "dimension", "velocity_mps"),
+        (suggestion_payload(slot="A", direction=0), "direction", "1 (more) or -1"),
+        (suggestion_payload(slot="A", direction=2), "direction", "1 (more) or -1"),
+    ]
+    for body, field, fix in cases:
+        ack, err = svc.handle_preference(body)
+        assert not ack.accepted and err is not None, body
+        assert err.field == field and fix in err.fix, (body, err)
+    # a neighbour outside the space
+    a = svc.record.iterations[0].trials[0].action
+    d = next(i for i in range(SPACE.dim)
+             if a[i] + SPACE.discretization[i] > SPACE.upper[i] + 1e-9
+             or a[i] - SPACE.discretization[i] < SPACE.lower[i] - 1e-9)
+    out = 1 if a[d] + SPACE.discretization[d] > SPACE.upper[d] + 1e-9 else -1
+    ack, err = svc.handle_preference(suggestion_payload(slot="A", dimension=SPACE.names[d],
+                                                        direction=out))
+    assert err is not None and err.field == "direction" and "bound" in err.problem
+    assert "other direction" in err.fix
+    stored = store.load("e1")
+    assert stored is not None and not stored.feedback and stored.learner_ops is None
