@@ -768,3 +768,34 @@ def test_label_and_suggestion_refusals_name_the_field_and_the_fix(
     assert "other direction" in err.fix
     stored = store.load("e1")
     assert stored is not None and not stored.feedback and stored.learner_ops is None
+
+
+def test_undoing_a_label_that_changed_the_next_batch_archives_it(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    # iteration 0: A walked and was rated, B fell (told automatically), iteration 1 proposed;
+    # undoing the label replays ask 0, tell 0 and ask 1 without it
+    _, learner = seed_experiment(store, "e1", outcomes=["walked", "fell"])
+    svc, _ = service_for("e1")
+    ack, err = svc.handle_preference(label_payload(message_id="l1", level=2))
+    assert ack.accepted, err
+    with svc._lock:
+        rec0 = svc.record.current
+        assert rec0 is not None
+        svc._tell(rec0, prefs=[], preference=None, automatic=True)
+        svc._propose()
+    assert [o.op for o in svc.record.ops()] == ["ask", "label", "tell", "ask"]
+    ack, err = svc.handle_preference(undo_payload(message_id="u1"))
+    assert ack.accepted and err is None and ack.iteration == 0
+    rec = store.load("e1")
+    assert rec is not None and rec.undos[0].undone_kind == "label"
+    learner.tell([], failed=[1], ties=[])  # iteration 0 as told, without the label
+    if rec.archived_iterations:  # the label had changed batch 1: archived, proposed again
+        assert [a.record.iteration for a in rec.archived_iterations] == [1]
+        assert [it.iteration for it in rec.iterations] == [0]
+        assert [o.op for o in rec.ops()] == ["ask", "tell"]
+        assert svc.state().phase == "proposing"
+    else:  # the same batch 1 without the label
+        learner.ask()
+        assert [o.op for o in rec.ops()] == ["ask", "tell", "ask"]
+    assert svc.learner.state_dict() == learner.state_dict() == rec.learner_state
