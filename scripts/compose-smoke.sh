@@ -32,10 +32,11 @@ export ROBOT_ID="amber3m-smoke"
 # longest supervision timeout the robot accepts
 export SIM_REAL_TIME_FACTOR=1 GAITPREF_BRIDGE_SIM_SUPERVISION_TIMEOUT_S=0.5
 export GAITPREF_CONCURRENCY=1
-# Room for a solve on a busy CI host (12 s by default; a worker's first task also builds the
-# NLP, 87 s on a loaded 2-core host); the chain solve < task limit (+8 s) < visibility timeout
-# (the redelivery of the killed worker's task) <= recovery budget.
-export GAITPREF_SOLVE_TIME_LIMIT_S=150 GAITPREF_VISIBILITY_TIMEOUT_S=170 \
+# Room for a solve on a busy CI host (12 CPU seconds by default; a worker's first task also
+# builds the NLP, 87 s on a loaded 2-core host), its wall time bounded by the budget itself
+# (max slowdown 1); the chain solve < task limit (+14 s) < visibility timeout (the backstop; the
+# killed worker's task is re-queued once its 10 s lease lapses) <= recovery budget.
+export GAITPREF_SOLVE_TIME_LIMIT_S=150 GAITPREF_MAX_SLOWDOWN=1 GAITPREF_VISIBILITY_TIMEOUT_S=170 \
   GAITPREF_RECOVERY_BUDGET_S=175
 export GAITPREF_EXPERIMENT_MAX_ITERATIONS=3
 export GAITPREF_EXPERIMENT_TRIAL_STEPS=10
