@@ -50,6 +50,24 @@ def solve_wanted_key(gait_id: str) -> str:
     return f"{SOLVE_WANTED_PREFIX}:{gait_id}"
 
 
+#: Redis (broker database): ``gaitpref.solve.lease:<instance>`` = a live worker's lease (TTL
+#: ``WorkerSettings.lease_ttl_s``); ``gaitpref.solve.held:<delivery tag>`` = the instance that
+#: received that message. Under ``gaitpref.solve`` (the workers' ACL pattern
+#: ``~gaitpref.solve*``, and not ``gaitpref:worker:*``, which counts live workers).
+LEASE_PREFIX = "gaitpref.solve.lease"
+HELD_PREFIX = "gaitpref.solve.held"
+
+
+def lease_key(instance: str) -> str:
+    """Redis key of the lease of the worker instance ``instance``."""
+    return f"{LEASE_PREFIX}:{instance}"
+
+
+def held_key(delivery_tag: str) -> str:
+    """Redis key naming the worker instance that received the message ``delivery_tag``."""
+    return f"{HELD_PREFIX}:{delivery_tag}"
+
+
 #: Redis (cache database), written by ``gaitpref precompute``
 #: (:mod:`services.optimizer_worker.precompute`), per robot model id and solver-options hash
 #: (the gait cache's namespace): ``gaitpref:feasibility:<model_id>:<options hash>`` = the

@@ -55,24 +55,6 @@ REMOTE_CONTROL_COMMANDS = frozenset({"revoke"})
 #: ``HEARTBEAT_TTL_S`` after the worker's main process stopped (or hung).
 HEARTBEAT_PERIOD_S = 2.0
 HEARTBEAT_TTL_S = 10.0
-#: Redis (broker database): ``gaitpref.solve.lease:<instance>`` = a live worker's lease (TTL
-#: ``WorkerSettings.lease_ttl_s``); ``gaitpref.solve.held:<delivery tag>`` = the instance that
-#: received that message. Under ``gaitpref.solve`` (the workers' ACL pattern
-#: ``~gaitpref.solve*``, and not ``gaitpref:worker:*``, which counts live workers).
-LEASE_PREFIX = "gaitpref.solve.lease"
-HELD_PREFIX = "gaitpref.solve.held"
-
-
-def lease_key(instance: str) -> str:
-    """Redis key of the lease of the worker instance ``instance``."""
-    return f"{LEASE_PREFIX}:{instance}"
-
-
-def held_key(delivery_tag: str) -> str:
-    """Redis key naming the worker instance that received the message ``delivery_tag``."""
-    return f"{HELD_PREFIX}:{delivery_tag}"
-
-
 def celery_config(settings: WorkerSettings) -> dict[str, Any]:
     """The workers' Celery configuration for ``settings`` (a plain dict, for inspection and
     tests): the client's (:func:`services.optimizer_worker.client.client_config`) plus
@@ -209,7 +191,7 @@ class Lease:
         #: one failed).
         self._renewed_since: float | None = None
         self.instance = f"{node}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
-        self.key = lease_key(self.instance)
+        self.key = keys.lease_key(self.instance)
         self.unacked_index_key = unacked_index_key
         self.restore = restore
         self.ttl_ms = max(1, int(ttl_s * 1000))
@@ -225,7 +207,7 @@ class Lease:
         """Record that this instance received the message ``delivery_tag`` (best effort: an
         unrecorded message falls back to kombu's visibility timeout)."""
         try:
-            self.client.set(held_key(delivery_tag), self.instance, px=self.held_ms)
+            self.client.set(keys.held_key(delivery_tag), self.instance, px=self.held_ms)
         except TRANSIENT_REDIS_ERRORS as exc:
             log.warning("receipt of message %s not recorded: %s", delivery_tag, exc)
 
@@ -236,7 +218,7 @@ class Lease:
         tags = [t.decode() if isinstance(t, bytes) else str(t) for t in raw]
         if not tags:
             return []
-        holders = self.client.mget([held_key(t) for t in tags])
+        holders = self.client.mget([keys.held_key(t) for t in tags])
         held = {
             t: h.decode() if isinstance(h, bytes) else str(h)
             for t, h in zip(tags, holders, strict=True)
@@ -247,7 +229,7 @@ class Lease:
             return []
         pipe = self.client.pipeline(transaction=False)
         for h in others:
-            pipe.exists(lease_key(h))
+            pipe.exists(keys.lease_key(h))
         alive = {h for h, ok in zip(others, pipe.execute(), strict=True) if ok}
         restored = []
         for tag, holder in held.items():

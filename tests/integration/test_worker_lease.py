@@ -21,9 +21,10 @@ import pytest
 import redis
 
 from services.optimizer_worker.cache import GaitCache
-from services.optimizer_worker.celery_app import Lease, held_key, lease_key
+from services.optimizer_worker.celery_app import Lease
 from services.optimizer_worker.client import make_client_app, submit_batch
 from services.optimizer_worker.settings import WorkerSettings
+from shared.keys import held_key, lease_key
 from shared.redis_client import RedisSettings
 from shared.robot_model import AmberParams
 from shared.schemas.gait import SolverOptions
