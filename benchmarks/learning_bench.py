@@ -27,6 +27,9 @@ extra (a CPU build of torch first) and is imported only then.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learning_bench.py [--quick] [--ablation]
 [--botorch]``. Writes PNG plots to ``benchmarks/out/`` and prints the tables.
+
+Ordinal labels and coactive suggestions, at equal operator effort, with this bench's families,
+seeds and operator: :mod:`benchmarks.feedback_bench`.
 """
 
 from __future__ import annotations

@@ -308,7 +308,17 @@ def _certificate(slot: SlotState) -> str:
     if certified:
         return "passed"
     failures = getattr(slot, "certificate_failures", None) or []
-    return "FAILED" + (f": {failures[0]}" if failures else "")
+    if not failures:
+        return "FAILED"
+    first = failures[0] if len(failures[0]) <= CERTIFICATE_CHARS else (
+        failures[0][:CERTIFICATE_CHARS - 3] + "...")
+    more = f" (+{len(failures) - 1})" if len(failures) > 1 else ""
+    return f"FAILED: {first}{more}"
+
+
+#: The longest certificate failure shown in the table (the table must fit 160 columns; the
+#: whole list is in the record and the export).
+CERTIFICATE_CHARS = 24
 
 
 class ConsoleModel:
@@ -419,7 +429,7 @@ def slot_rows(model: ConsoleModel) -> list[SlotRow]:
         summ = summaries.get(s.trial_id or "")
         walked = "-" if summ is None else ("yes" if summ.walked else f"no ({summ.outcome})")
         if summ is None and s.status in ("walked", "fell"):
-            walked = "yes" if s.status == "walked" else "no"
+            walked = "yes" if s.status == "walked" or getattr(s, "walked", None) else "no"
         rows.append(SlotRow(
             slot=s.slot, action=_fmt_action(s.action), status=s.status,
             certificate=_certificate(s), walked=walked,
@@ -428,8 +438,10 @@ def slot_rows(model: ConsoleModel) -> list[SlotRow]:
             velocity_mps=_fmt(summ.mean_forward_velocity_mps if summ
                               else s.mean_forward_velocity_mps, ".3f"),
             mcot=_fmt(summ.mcot if summ else s.mcot, ".3f"),
-            tracking_rad=_fmt(summ.tracking_error_rms_rad if summ else None, ".4f"),
-            impact_mps=_fmt(summ.peak_impact_velocity_mps if summ else None, ".3f"),
+            tracking_rad=_fmt(summ.tracking_error_rms_rad if summ
+                              else getattr(s, "tracking_error_rms_rad", None), ".4f"),
+            impact_mps=_fmt(summ.peak_impact_velocity_mps if summ
+                            else getattr(s, "peak_impact_velocity_mps", None), ".3f"),
             judge=s.slot in state.judge, reason=s.reason,
         ))
     return rows

@@ -205,6 +205,10 @@ def test_the_certificate_column_reads_the_verdict_when_the_state_carries_it() ->
     assert _certificate(SimpleNamespace(certified=True)) == "passed"  # type: ignore[arg-type]
     failed = SimpleNamespace(certified=False, certificate_failures=["min_normal_force_n: 2 N"])
     assert _certificate(failed) == "FAILED: min_normal_force_n: 2 N"  # type: ignore[arg-type]
+    long = SimpleNamespace(certified=False, certificate_failures=[
+        "no certificate (solved with SolverOptions.certify=False or not converged)", "x"])
+    cell = _certificate(long)  # type: ignore[arg-type]
+    assert cell == "FAILED: no certificate (solve... (+1)" and len(cell) <= 40
 
 
 def walked_summary(trial_id: str, *, walked: bool = True) -> TrialSummary:
