@@ -1420,9 +1420,10 @@ class ExperimentService:
                           "slot": msg.slot, "payload": msg.model_dump_json()}],
         )
         self._learner = learner
-        if self.record.current is not None and self.record.current.phase == \
-                "awaiting_preference":
-            self._cancel_presolves()  # the possible next batches changed
+        if self._presolves or self._presolve_plan is not None:
+            # the possible next batches changed: planned again (the pre-solves still wanted
+            # are kept, the others cancelled)
+            self._presolve_plan = None
             self._request_presolve_plan()
         if self._on_event is not None:
             self._on_event(kind, self.record)
