@@ -1277,7 +1277,10 @@ class ExperimentService:
         self._learner = learner
         if archive:
             self._abandon.set()
-        self._cancel_presolves()
+        if archive or op.op == "tell":
+            self._cancel_presolves()  # planned for answers, or a batch, no longer current
+        else:
+            self._presolve_plan = None  # a label's or suggestion's: planned again below
         self._phase = phase
         log.info("experiment %s: %s of iteration %d undone by %s (%s); iterations %s "
                  "archived", self.experiment_id, entry.undone_kind, entry.undone_iteration,
@@ -1287,7 +1290,7 @@ class ExperimentService:
         who = undo.operator or "an operator"
         self._publish(f"iteration {entry.undone_iteration}'s {entry.undone_kind} undone by "
                       f"{who}; {message}")
-        if phase == "awaiting_preference":
+        if phase != "proposing":
             self._request_presolve_plan()
         return entry
 
