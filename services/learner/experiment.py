@@ -25,9 +25,11 @@ Algorithm 1 on hardware). Each iteration:
    (:func:`answer_probabilities` from the learner's posterior at the batch, ordered by
    :func:`presolve_order`). Once the answer is known the pre-solves of its next batch are kept
    and the others cancelled at once;
-5. **tell**: the validated preference is told to the learner (gaits that failed to solve or fell
-   are passed as ``failed``: the learner's policy ranks them below every walking gait); if fewer
-   than two gaits walked there is nothing to compare and the iteration is told at once.
+5. **tell**: the validated preference is told to the learner, and each gait that did not walk by
+   what its outcome says (:func:`outcomes_of`): one that fell loses to every walking gait, a
+   genuine solve failure joins the learner's known-infeasible set without a comparison, a solve
+   out of time or a gait never run is no evidence either way; if fewer than two gaits walked
+   there is nothing to compare and the iteration is told at once.
 
 The record (:class:`~shared.schemas.experiment.ExperimentRecord`, learner state included) is
 written to the store after every change, so a restarted service continues exactly where the
@@ -121,7 +123,12 @@ from shared.schemas.experiment import (
     slot_index,
     slot_label,
 )
-from shared.schemas.gait import UNCERTIFIED_STATUS, GaitResult
+from shared.schemas.gait import (
+    TIMED_OUT_ERROR_PREFIX,
+    UNCERTIFIED_STATUS,
+    GaitResult,
+    solve_timed_out,
+)
 
 log = logging.getLogger("gaitpref.experiment")
 
@@ -329,7 +336,7 @@ class ExperimentService:
         self._presolves: dict[ActionKey, _Presolve] = {}
         #: Pre-solves of the told answer's next batch, taken by its solve.
         self._adopted: dict[ActionKey, _Presolve] = {}
-        #: ``(iteration, walking slots, failed slots)`` the pre-solves were planned for.
+        #: ``(iteration, walking slots, the others by outcome)`` the pre-solves were planned for.
         self._presolve_plan: tuple[Any, ...] | None = None
         self._plan_lock = threading.Lock()
         #: Trial ids this process sent or settled (asked the bridge about), and adopted.
@@ -674,7 +681,8 @@ class ExperimentService:
                 batch.cancel()
             for pos, k in enumerate(ks):
                 if pos not in seen:
-                    self._record_solve(k, SolvedGait(pos, None, error=f"solve timed out: {exc}"))
+                    self._record_solve(k, SolvedGait(
+                        pos, None, error=f"{TIMED_OUT_ERROR_PREFIX}solve batch: {exc}"))
                     out.put((k, None))
         except Exception as exc:  # handed to the runner thread, which raises it
             out.put(exc)
@@ -748,6 +756,7 @@ class ExperimentService:
                 assert r is not None
                 upd = {
                     "solve_status": "failed", "solve_wall_time_s": r.wall_time_s,
+                    "solve_timed_out": r.timed_out,  # uncertified only for checks not run
                     "certified": False, "certificate_failures": failures,
                     "solve_message": clip_reason(
                         "uncertified, not sent to the robot: " + "; ".join(failures)
@@ -760,6 +769,7 @@ class ExperimentService:
                 upd = {
                     "solve_status": "failed", "solve_message": msg,
                     "solve_wall_time_s": None if r is None else r.wall_time_s,
+                    "solve_timed_out": solve_timed_out(r, got.error),
                 }
             now = self.clock()
             upd["presolved"] = presolved
@@ -1329,8 +1339,7 @@ class ExperimentService:
             raise PreferenceRejectedError(
                 f"iterations[{it.iteration}].told", "is missing in the record",
                 "undo only in a record whose earlier iterations were told")
-        return TellOp(it.iteration, [(w, l) for w, l in told.prefs], told.failed,
-                      None if told.ties is None else [(a, b) for a, b in told.ties])
+        return _tell_op(it.iteration, told)
 
     # ---- labels and suggestions ------------------------------------------------------------
     def _handle_feedback(self, msg: Label | Suggestion, now: float) -> PreferenceAck:
@@ -1513,7 +1522,6 @@ class ExperimentService:
         n = len(cur.trials)
         labels = ", ".join(t.slot for t in cur.trials)
         judge = [t.slot for t in cur.trials if t.walked]
-        failed = [i for i, t in enumerate(cur.trials) if _failed(t)]
         prefs: list[tuple[int, int]] = []
         for k, pair in enumerate(pref.pairs):
             for role in ("winner", "loser"):
@@ -1526,24 +1534,24 @@ class ExperimentService:
                         f"{labels})", f"use one of the slots {judge}",
                     )
                 t = cur.trials[idx]
-                if not t.walked and (role == "winner" or not _failed(t)):
+                if not t.walked and (role == "winner" or not _fell(t)):
                     raise PreferenceRejectedError(
                         field, f"gait {label} did not walk ({t.status})",
-                        f"compare only the gaits that walked: {judge} (failed gaits already "
-                        "lose to every walking gait)",
+                        f"compare only the gaits that walked: {judge} (a gait that fell "
+                        "already loses to every walking gait; one that was not walked is no "
+                        "evidence either way)",
                     )
             prefs.append((slot_index(pair.winner), slot_index(pair.loser)))
         ties: list[tuple[int, int]] | None = None
         if pref.no_preference:
             ties = list(combinations([slot_index(s) for s in judge], 2))
-        return cur, {"prefs": prefs, "failed": failed, "ties": ties}
+        return cur, {"prefs": prefs, "ties": ties}
 
     def _tell(
         self,
         cur: IterationRecord,
         *,
         prefs: list[tuple[int, int]],
-        failed: list[int] | None = None,
         ties: list[tuple[int, int]] | None = None,
         preference: Preference | None,
         automatic: bool = False,
@@ -1551,27 +1559,34 @@ class ExperimentService:
         received_at: float | None = None,
     ) -> None:
         """Tell the learner (on a copy), store the record, then adopt the copy (and the
-        pre-solves of its next batch)."""
-        if failed is None:
-            failed = [i for i, t in enumerate(cur.trials) if _failed(t)]
+        pre-solves of its next batch). The gaits that did not walk are told by what their
+        outcome says (:func:`outcomes_of`)."""
+        outcomes = outcomes_of(cur.trials)
         if automatic or (ties is None and not prefs):
             ties = ties if ties is not None else []
         learner = LineCoSparNLP.from_state(self.learner.state_dict())
         try:
-            learner.tell(prefs, failed=failed, ties=ties)
+            learner.tell(prefs, ties=ties, **outcomes)
         except InputError as exc:
             raise PreferenceRejectedError(
                 f"learner.{exc.field}", exc.problem, exc.fix
             ) from exc
-        post = learner.posterior()
+        a_star: list[float] | None = None
+        a_star_mean: float | None = None
+        try:
+            post = learner.posterior()
+            a_star = [float(v) for v in learner.best()]
+            a_star_mean = float(post.mean[post.best_index])
+        except InputError:  # nothing walked yet (every gait so far failed to solve): no a*
+            pass
         it = cur.model_copy(
             update={
                 "phase": "told",
                 "told_at_unix_s": self.clock(),
                 "preference": preference,
-                "told": ToldFeedback(prefs=prefs, failed=failed, ties=ties, automatic=automatic),
-                "a_star": [float(v) for v in learner.best()],
-                "a_star_mean": float(post.mean[post.best_index]),
+                "told": ToldFeedback(prefs=prefs, ties=ties, automatic=automatic, **outcomes),
+                "a_star": a_star,
+                "a_star_mean": a_star_mean,
                 "preference_received_at_unix_s": received_at,
             }
         )
@@ -1588,7 +1603,7 @@ class ExperimentService:
             })
         else:
             entries.append({"kind": "automatic", "t_unix_s": self.clock(),
-                            "iteration": cur.iteration, "failed": failed})
+                            "iteration": cur.iteration, **outcomes})
         self._save(
             rec.model_copy(
                 update={
@@ -1643,15 +1658,16 @@ class ExperimentService:
                         or all(t.solve_status == "pending" for t in cur.trials)
                         or (limit is not None and rec.iterations_done + 1 >= limit)):
                     return
-                walks, failed = _expected_outcome(cur)
-                plan = (cur.iteration, tuple(walks), tuple(failed))
+                walks, outcomes = _expected_outcome(cur)
+                plan = (cur.iteration, tuple(walks),
+                        tuple(tuple(outcomes[k]) for k in sorted(outcomes)))
                 if plan == self._presolve_plan:
                     return
                 state = self.learner.state_dict()
             try:
                 answers = possible_answers(
                     LineCoSparNLP.from_state(state), [t.action for t in cur.trials],
-                    walks=walks, failed=failed,
+                    walks=walks, **outcomes,
                 )
             except InputError as exc:
                 log.warning("experiment %s: no pre-solve (%s)", self.experiment_id, exc)
@@ -1758,13 +1774,13 @@ def _start(target: Callable[..., None], *args: Any) -> threading.Thread:
     return thread
 
 
-def _expected_outcome(cur: IterationRecord) -> tuple[list[int], list[int]]:
-    """Slots that walked or are expected to (solving, or solved and not run yet); slots that
-    failed."""
+def _expected_outcome(cur: IterationRecord) -> tuple[list[int], dict[str, list[int]]]:
+    """Slots that walked or are expected to (solving, or solved and not run yet); what the
+    others tell the learner (:func:`outcomes_of`)."""
     walks = [i for i, t in enumerate(cur.trials)
              if t.walked or (t.solve_status in ("pending", "solved") and not t.trial_done)]
-    failed = [i for i, t in enumerate(cur.trials) if _failed(t)]
-    return walks, failed
+    outcomes = outcomes_of(cur.trials)
+    return walks, {kind: [i for i in idx if i not in walks] for kind, idx in outcomes.items()}
 
 
 @dataclass(frozen=True)
@@ -1774,7 +1790,8 @@ class PossibleAnswer:
     Attributes:
         label: the winning slot, ``"none"`` (no preference) or ``"automatic"`` (fewer than two
             gaits walk: told without asking).
-        prefs, failed, ties: the learner's feedback (batch indices, as :meth:`_tell` gives it).
+        prefs, failed, ties, solve_failed, timed_out: the learner's feedback (batch indices, as
+            :meth:`_tell` gives it).
         probability: the posterior probability of this answer.
         next_batch: the learner's next batch after it.
     """
@@ -1785,6 +1802,8 @@ class PossibleAnswer:
     ties: list[tuple[int, int]] | None
     probability: float
     next_batch: list[list[float]]
+    solve_failed: list[int] = dataclasses.field(default_factory=list)
+    timed_out: list[int] = dataclasses.field(default_factory=list)
 
 
 def answer_probabilities(mean: FloatArray, cov: FloatArray, *, preference_noise: float
@@ -1821,13 +1840,16 @@ def answer_probabilities(mean: FloatArray, cov: FloatArray, *, preference_noise:
 
 
 def possible_answers(learner: LineCoSparNLP, actions: Sequence[Sequence[float]], *,
-                     walks: Sequence[int], failed: Sequence[int]) -> list[PossibleAnswer]:
+                     walks: Sequence[int], failed: Sequence[int],
+                     solve_failed: Sequence[int] = (), timed_out: Sequence[int] = (),
+                     ) -> list[PossibleAnswer]:
     """Every answer to the batch ``actions`` (the learner's pending batch) whose gaits ``walks``
     walk and ``failed`` failed, likeliest first, each with the learner's next batch after it.
 
     ``learner`` is only read (each answer is told to a copy).
     """
     walks, failed = list(walks), list(failed)
+    unwalked = {"solve_failed": list(solve_failed), "timed_out": list(timed_out)}
     Ties = list[tuple[int, int]] | None
     feedback: list[tuple[str, list[tuple[int, int]], Ties, float]]
     if len(walks) < 2:
@@ -1845,9 +1867,9 @@ def possible_answers(learner: LineCoSparNLP, actions: Sequence[Sequence[float]],
     out = []
     for label, prefs, ties, prob in feedback:
         clone = LineCoSparNLP.from_state(state)
-        clone.tell(prefs, failed=failed, ties=ties)
+        clone.tell(prefs, failed=failed, ties=ties, **unwalked)
         out.append(PossibleAnswer(
-            label=label, prefs=prefs, failed=failed, ties=ties, probability=prob,
+            label=label, prefs=prefs, failed=failed, ties=ties, probability=prob, **unwalked,
             next_batch=[[float(v) for v in a] for a in clone.ask()],
         ))
     return sorted(out, key=lambda a: -a.probability)
@@ -1887,9 +1909,27 @@ def _converged(result: GaitResult) -> bool:
     return result.success or result.status == UNCERTIFIED_STATUS
 
 
-def _failed(t: TrialRecord) -> bool:
-    """A gait that failed to solve or did not walk (fell, aborted)."""
-    return t.solve_status == "failed" or (t.summary is not None and not t.summary.walked)
+def _fell(t: TrialRecord) -> bool:
+    """A gait that ran on the robot and did not walk (fell, aborted): it loses to every walking
+    gait of its batch."""
+    return t.summary is not None and not t.summary.walked
+
+
+def outcomes_of(trials: Sequence[TrialRecord]) -> dict[str, list[int]]:
+    """What the batch's gaits that did not walk tell the learner (:meth:`LineCoSparNLP.tell`'s
+    keywords): ``failed``, the gaits that fell (each loses to every walking gait: the operator
+    saw it); ``solve_failed``, the genuine solve failures, uncertified gaits included (no
+    comparison, the action joins the learner's known-infeasible set); ``timed_out``, the gaits
+    with no evidence either way (a solve out of time, a gait never run: refused, no answer)."""
+    out: dict[str, list[int]] = {"failed": [], "solve_failed": [], "timed_out": []}
+    for i, t in enumerate(trials):
+        if _fell(t):
+            out["failed"].append(i)
+        elif t.solve_status == "failed":
+            out["timed_out" if t.solve_timed_out else "solve_failed"].append(i)
+        elif not t.walked:
+            out["timed_out"].append(i)
+    return out
 
 
 _FIXES = {
@@ -1978,6 +2018,13 @@ def _precheck(payload: bytes) -> str:
     return text
 
 
+def _tell_op(iteration: int, told: ToldFeedback) -> TellOp:
+    """The replayable ``tell`` of an iteration's recorded feedback."""
+    return TellOp(iteration, [(w, l) for w, l in told.prefs], told.failed,
+                  None if told.ties is None else [(a, b) for a, b in told.ties],
+                  solve_failed=told.solve_failed, timed_out=told.timed_out)
+
+
 def _ops_before(rec: ExperimentRecord, j: int) -> list[LearnerOp]:
     """The learner's op log up to awaiting iteration ``j``'s answer: ask and tell of each
     iteration before ``j`` (all told), then ask for ``j``'s batch."""
@@ -1989,8 +2036,7 @@ def _ops_before(rec: ExperimentRecord, j: int) -> list[LearnerOp]:
                 f"iterations[{it.iteration}].told", "is missing in the record",
                 "undo only in a record whose earlier iterations were told")
         ops.append(AskOp(it.iteration, it.actions))
-        ops.append(TellOp(it.iteration, [(w, l) for w, l in told.prefs], told.failed,
-                          None if told.ties is None else [(a, b) for a, b in told.ties]))
+        ops.append(_tell_op(it.iteration, told))
     ops.append(AskOp(j, rec.iterations[j].actions))
     return ops
 

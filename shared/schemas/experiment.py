@@ -435,6 +435,9 @@ class TrialRecord(BaseModel):
     gait_id: str | None = None
     solve_status: SolveStatus = "pending"
     solve_message: str = ""
+    #: The solve failed only for lack of time (:func:`shared.schemas.gait.solve_timed_out`):
+    #: no data point against the action (told to the learner as ``timed_out``).
+    solve_timed_out: bool = False
     solve_wall_time_s: float | None = None
     solve_cache_hit: bool | None = None
     mcot_planned: float | None = None
@@ -494,10 +497,16 @@ class ToldFeedback(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     prefs: list[tuple[int, int]]
+    #: Gaits that fell or were aborted on the robot (each loses to every walking gait); in
+    #: records written before ``solve_failed`` existed, failed solves too.
     failed: list[int]
     ties: list[tuple[int, int]] | None
     #: True when no operator answer was needed (fewer than two gaits walked).
     automatic: bool
+    #: Gaits whose solve genuinely failed (no comparison; the learner's known-infeasible set).
+    solve_failed: list[int] = Field(default_factory=list)
+    #: Gaits with no evidence either way (a solve out of time, a gait never run).
+    timed_out: list[int] = Field(default_factory=list)
 
 
 class IterationRecord(BaseModel):

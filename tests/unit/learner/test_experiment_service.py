@@ -89,7 +89,8 @@ def seed_experiment(
 ) -> tuple[ExperimentRecord, LineCoSparNLP]:
     """Store an experiment whose first batch was solved and run.
 
-    ``outcomes`` per slot: ``walked``, ``fell`` or ``solve_failed``.
+    ``outcomes`` per slot: ``walked``, ``fell``, ``solve_failed`` or ``timed_out`` (its solve
+    ran out of time).
     """
     config = config or ExperimentConfig(n_per_iteration=len(outcomes))
     learner = make_learner(config, SPACE)
@@ -101,6 +102,10 @@ def seed_experiment(
         if out == "solve_failed":
             trials.append(TrialRecord(slot=slot, action=a.tolist(), solve_status="failed",
                                       solve_message="Infeasible_Problem_Detected"))
+        elif out == "timed_out":
+            trials.append(TrialRecord(slot=slot, action=a.tolist(), solve_status="failed",
+                                      solve_message="Maximum_CpuTime_Exceeded",
+                                      solve_timed_out=True))
         else:
             trials.append(TrialRecord(
                 slot=slot, action=a.tolist(), solve_status="solved", gait_id=f"g{i}",
@@ -308,6 +313,28 @@ def test_no_preference_is_recorded_as_ties(
     assert stored.learner_state["comparisons"] == []
 
 
+def test_each_gait_that_did_not_walk_is_told_by_what_its_outcome_says(
+    store: ExperimentStore, service_for: Callable[..., Any]
+) -> None:
+    cfg = ExperimentConfig(n_per_iteration=4, max_iterations=1)
+    rec, learner = seed_experiment(store, "e1", config=cfg, phase="running",
+                                   outcomes=["walked", "fell", "solve_failed", "timed_out"])
+    svc, _ = service_for("e1")
+    assert svc.advance() is True  # one gait walked: told at once
+    stored = store.load("e1")
+    assert stored is not None
+    told = stored.iterations[0].told
+    assert told is not None and told.automatic
+    # a fall loses; a genuine solve failure is infeasible, not a loss; a time-out says nothing
+    assert (told.failed, told.solve_failed, told.timed_out) == ([1], [2], [3])
+    learner.tell([], ties=[], failed=[1], solve_failed=[2], timed_out=[3])
+    assert stored.learner_state == json.loads(learner.to_json())
+    actions = [t.action for t in rec.iterations[0].trials]
+    assert stored.learner_state["known_infeasible"] == [actions[2]]
+    assert actions[3] not in stored.learner_state["actions"]  # no evidence: not executed
+    assert [c[:2] for c in stored.learner_state["comparisons"]] == [[0, 1]]  # the fall lost
+
+
 def test_fewer_than_two_walking_gaits_are_told_without_asking(
     store: ExperimentStore, service_for: Callable[..., Any]
 ) -> None:
@@ -319,8 +346,9 @@ def test_fewer_than_two_walking_gaits_are_told_without_asking(
     stored = store.load("e1")
     assert stored is not None
     told = stored.iterations[0].told
-    assert told is not None and told.automatic and told.failed == [0]
-    learner.tell([], failed=[0], ties=[])
+    assert told is not None and told.automatic and told.failed == []
+    assert told.solve_failed == [0]  # no comparison: the learner's known-infeasible set
+    learner.tell([], ties=[], solve_failed=[0])
     assert stored.learner_state == json.loads(learner.to_json())
     assert np.allclose(stored.iterations[0].a_star or [], learner.best())
     assert svc.advance() is False  # max_iterations reached
