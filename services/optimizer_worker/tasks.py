@@ -8,10 +8,11 @@ stores the result and returns it as a JSON dict (:class:`shared.schemas.gait.Gai
 solve whose task was cancelled (its cooperative cancel flag,
 :func:`shared.keys.solve_cancel_key`) while no other task wants its gait
 (:func:`shared.keys.solve_wanted_key`) stops between IPOPT iterations (:class:`CancelProbe`,
-Redis read at most every :data:`CANCEL_POLL_S`): nothing is cached, and the task ends REVOKED,
-like a task revoked before it started. Only transient Redis errors are retried: first inside
-redis-py (the cache's client has redis-py's ``Retry``), then by Celery (``autoretry_for`` with
-exponential ``retry_backoff``).
+Redis read at most every :data:`CANCEL_POLL_S`, and once more before its gait is stored, so
+one cancelled during its certificate is not stored either): nothing is cached, and the task
+ends REVOKED, like a task revoked before it started. Only transient Redis errors are retried:
+first inside redis-py (the cache's client has redis-py's ``Retry``), then by Celery
+(``autoretry_for`` with exponential ``retry_backoff``).
 
 The default NLP (``WorkerSettings.solver_options``) is built once per worker, in its main
 process before the pool forks (``celeryd_after_setup``, :func:`prebuild`); every pool process
@@ -110,7 +111,11 @@ class CancelProbe:
         now = self._clock()
         if self._last is not None and now - self._last < self.period_s:
             return False
-        self._last = now
+        return self.read()
+
+    def read(self) -> bool:
+        """Read Redis now, whenever it was last read (a Redis error reads as "go on")."""
+        self._last = self._clock()
         try:
             self.stopped = self.check()
         except TRANSIENT_REDIS_ERRORS as exc:
@@ -325,7 +330,9 @@ def run_solve(task: Task, payload: Any, settings: WorkerSettings) -> dict[str, A
                 result = solver.solve(request.action, warm_start=warm, should_stop=probe)
             except InputError as exc:  # the core's own validation of the action
                 raise RejectedRequestError(exc.field, exc.problem, exc.fix) from None
-            if result.status == CANCELLED_STATUS:  # raised through the cache: not stored
+            # cancelled, or cancelled during the certificate's seconds (read again now): raised
+            # through the cache, so a cancelled solve never stores a gait
+            if result.status == CANCELLED_STATUS or (probe is not None and probe.read()):
                 raise SolveCancelledError(token)
             return result.model_copy(update={
                 "warm_start_id": ws_id if warm is not None and not seed_note else None,

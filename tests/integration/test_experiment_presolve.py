@@ -163,6 +163,21 @@ def next_batch(rec: ExperimentRecord, prefs: list[tuple[int, int]],
     return [a.tolist() for a in learner.ask()]
 
 
+def settle_cancel_flags(r: redis.Redis, *, quiet_s: float = 1.0, timeout_s: float = 30.0
+                        ) -> None:
+    """Wait until solve cancel flags exist and their number has not changed for ``quiet_s``."""
+    deadline = time.monotonic() + timeout_s
+    seen, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        n = sum(1 for _ in r.scan_iter(f"{keys.SOLVE_CANCEL_PREFIX}:*"))
+        if n != seen:
+            seen, since = n, time.monotonic()
+        elif n > 0 and time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the cancel flags did not settle in {timeout_s} s ({seen} set)")
+
+
 def idle(r: redis.Redis) -> bool:
     """No solve queued, none delivered and unacknowledged (running), no single-flight lock."""
     queued = sum(int(r.llen(k)) for k in r.scan_iter(f"{keys.SOLVE_QUEUE}*")
@@ -252,6 +267,10 @@ def test_a_stale_presolve_is_cancelled_and_never_sent_to_the_robot(
             pref = Preference(experiment_id=eid, iteration=0,
                               pairs=[PreferencePair(winner="A", loser="B")])
             assert operator.prefer(pref, timeout_s=15.0).accepted
+            # the cancels reach Redis from the pre-solves' own threads, a moment after the ack:
+            # a pre-solve may finish in between (legitimately); once the cancel flags are all
+            # set, what is not cached yet must never be
+            settle_cancel_flags(r)
             unfinished = [a for a in stale if not r.exists(gait_id(a)) and a not in FILLERS]
             assert unfinished, "every pre-solve finished before the answer: nothing to cancel"
             nxt = wait_record(store, eid, lambda x: len(x.iterations) == 2 and all(

@@ -282,6 +282,7 @@ def test_cancel_probe_stops_only_a_flagged_task_nobody_else_wants(server: RedisS
         client.srem(keys.solve_wanted_key("g"), "t2")
         now[0] += 0.1
         assert not probe()  # not read again within the period
+        assert probe.read()  # unless read now (a solve about to store its gait does)
         now[0] += 0.15
         assert probe()
         client.delete(keys.solve_cancel_key("t1"))
