@@ -15,6 +15,7 @@ private socket) and the console are stopped by pid at the end.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -32,6 +33,7 @@ from services.learner.experiment_settings import ExperimentSettings
 from services.learner.experiment_store import ExperimentStore
 from services.local.harness import CLI_MODULE, REPO_ROOT, EmbeddedRobot
 from services.optimizer_worker.settings import OptimizerClientSettings
+from shared.action_space import ActionSpace
 from shared.redis_client import RedisSettings
 from shared.schemas.experiment import ExperimentRecord
 from shared.schemas.gait import SolverOptions
@@ -229,10 +231,34 @@ def test_the_console_answers_stops_and_shows_acks(
             screen = tmux.wait_screen(lambda s: "no preference between the gaits" in s,
                                       what="the help")
             (tmp_path / "console.txt").write_text(screen.rstrip() + "\n")
+            # a label of the gait just walked, a suggestion on it, and the suggestion undone:
+            # each acknowledged on screen, all three in the record with their operator
+            dimension = ActionSpace.paper_default().names[0]  # the header's "suggest on"
+            tmux.send("4")
+            tmux.wait_screen(lambda s: re.search(r"ack: label 4 for gait \w .* accepted", s)
+                             is not None, what="the label's ack")
+            tmux.send("Right")
+            tmux.wait_screen(lambda s: re.search(rf"ack: suggestion: .* more {dimension} "
+                                                 "accepted", s) is not None,
+                             what="the suggestion's ack")
+            tmux.send("u")
+            tmux.wait_screen(lambda s: "ack: undo the last answer accepted" in s,
+                             what="the undo's ack")
+            fed = wait_record(store, eid, lambda r: len(r.undos) == 1)
+            label, suggestion = fed.feedback
+            assert (label.kind, label.level, label.operator) == ("label", 4, "alice")
+            assert label.undone_by is None and label.slot in walked
+            assert suggestion.kind == "suggestion" and suggestion.direction == 1
+            assert suggestion.dimension == dimension
+            undo = fed.undos[0]
+            assert undo.operator == "alice" and undo.undone_kind == "suggestion"
+            assert suggestion.undone_by == undo.message_id
             # the answer: acknowledged on screen, stored as this operator's preference
             winner = walked[-1]
             tmux.send(winner.lower())
-            tmux.wait_screen(lambda s: "accepted" in s, what="the acknowledgement")
+            tmux.wait_screen(lambda s: re.search(rf"ack: iteration {cur.iteration}: {winner}>"
+                                                 ".* accepted", s) is not None,
+                             what="the acknowledgement")
             told = wait_record(store, eid, lambda r: r.iterations[cur.iteration].phase == "told")
             pref = told.iterations[cur.iteration].preference
             assert pref is not None and pref.operator == "alice"
