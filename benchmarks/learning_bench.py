@@ -191,9 +191,21 @@ def _answer(
     u: FloatArray, op_rng: np.random.Generator, sc: Scenario, walking: list[int],
     coin_flips: bool,
 ) -> tuple[list[tuple[int, int]], list[tuple[int, int]] | None]:
-    """The operator's answer on the walking gaits: ``(prefs, ties)``."""
+    """The operator's answer on the walking gaits: ``(prefs, ties)``. Of more than two, the
+    operator names the best (perceived utility ``U + N(0, sigma^2)`` each, the same noise on a
+    difference as for two): it wins over each of the others."""
     if len(walking) < 2:
         return [], []
+    if len(walking) > 2:
+        p = u[walking] + sc.sigma_op * op_rng.standard_normal(len(walking))
+        if coin_flips:
+            p = op_rng.random(len(walking))
+        order = np.argsort(-p)
+        if p[order[0]] - p[order[1]] < sc.tie_band:
+            return [], [(walking[i], walking[j]) for i in range(len(walking))
+                        for j in range(i + 1, len(walking))]
+        w = walking[int(order[0])]
+        return [(w, k) for k in walking if k != w], None
     a, b = walking[0], walking[1]
     # probit operator: perceived difference d = U(a) - U(b) + N(0, 2 sigma^2)
     d = 0.0 if coin_flips else float(u[a] - u[b])
@@ -214,10 +226,13 @@ def run_one(
     sigma_op: float | Scenario,
     *,
     coin_flips: bool = False,
+    n_per_iteration: int = 2,
 ) -> Run:
-    """One learning run; ``coin_flips`` makes the operator answer at random (timing)."""
+    """One learning run; ``coin_flips`` makes the operator answer at random (timing);
+    ``n_per_iteration`` gaits per batch (the operator names the best of them)."""
     sc = sigma_op if isinstance(sigma_op, Scenario) else Scenario(sigma_op=float(sigma_op))
-    learner = LineCoSparNLP(space, n_per_iteration=2, random_seed=seed, config=cfg)
+    learner = LineCoSparNLP(space, n_per_iteration=n_per_iteration, random_seed=seed,
+                            config=cfg)
     op_rng = np.random.default_rng(10_000 + seed)
     fail_rng = np.random.default_rng(20_000 + seed)
     best_u = np.empty(iters)
@@ -305,6 +320,8 @@ def main() -> None:
     ap.add_argument("--families", default="bump,two_peak,gp_paper")
     ap.add_argument("--timing-iters", type=int, default=200, help="0 = skip the timing run")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--n-per-iteration", type=int, default=2,
+                    help="gaits per batch; with 3 the operator names the best of three")
     args = ap.parse_args()
     seeds = _seeds(args)
     iters = args.iters or (30 if args.quick else 50)
@@ -331,7 +348,8 @@ def main() -> None:
 
                 runs = [run_botorch(space, utils[s], s, iters, scenario) for s in seeds]
             else:
-                runs = [run_one(space, cfg, utils[s], s, iters, scenario) for s in seeds]
+                runs = [run_one(space, cfg, utils[s], s, iters, scenario,
+                                n_per_iteration=args.n_per_iteration) for s in seeds]
             res[(fam, name)] = runs
             b = np.array([r.best_u for r in runs])
             print(
@@ -375,7 +393,7 @@ def main() -> None:
     if not args.no_plots:
         _plots(res, families, list(methods), iters)
     if args.timing_iters:
-        _timing(space, args.timing_iters, args.sigma_op)
+        _timing(space, args.timing_iters, args.sigma_op, n_per_iteration=args.n_per_iteration)
 
 
 def _plots(
@@ -417,14 +435,17 @@ def _plots(
     print(f"plots: {OUT}/learning_a_star.png, learning_sampled.png")
 
 
-def _timing(space: ActionSpace, n_iter: int, sigma_op: float) -> None:
+def _timing(space: ActionSpace, n_iter: int, sigma_op: float, *, n_per_iteration: int = 2
+            ) -> None:
     """ask()+tell() wall time, hyperparameter fitting included, 3 seeds per operator."""
-    print(f"\nask()+tell() wall time of the default (1 thread), iterations 1..{n_iter}, 3 seeds:")
+    print(f"\nask()+tell() wall time of the default (1 thread, {n_per_iteration} gaits per "
+          f"batch), iterations 1..{n_iter}, 3 seeds:")
     for label, coin in (("bump operator", False), ("coin-flip operator", True)):
         ts, cs = [], []
         for seed in (123, 124, 125):
             util = make_utility("bump", space, np.random.default_rng(seed))
-            r = run_one(space, LearnerConfig(), util, seed, n_iter, sigma_op, coin_flips=coin)
+            r = run_one(space, LearnerConfig(), util, seed, n_iter, sigma_op, coin_flips=coin,
+                        n_per_iteration=n_per_iteration)
             ts.append(r.times)
             cs.append(r.cpu)
         t, c_t = np.array(ts), np.array(cs)

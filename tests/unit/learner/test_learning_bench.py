@@ -17,6 +17,7 @@ from benchmarks.learning_bench import (
     REPORT_SEEDS,
     TUNING_SEEDS,
     Scenario,
+    _answer,
     make_utility,
     run_one,
 )
@@ -38,6 +39,27 @@ def test_failures_are_told_as_asked(fail_as: str) -> None:
     assert run.best_u.shape == (8,) and np.all((run.best_u >= 0) & (run.best_u <= 1))
     assert run.cpu is not None and np.all(run.cpu >= 0)
     assert np.nanmax(run.changed) <= 1.0 and 0.0 <= run.ties <= 1.0
+
+
+def test_of_three_gaits_the_operator_names_the_best_over_each_other() -> None:
+    u = np.array([0.2, 0.9, 0.5])
+    rng = np.random.default_rng(0)
+    prefs, ties = _answer(u, rng, Scenario(sigma_op=1e-6), [0, 1, 2], False)
+    assert ties is None and prefs == [(1, 0), (1, 2)]
+    # noisy: the winner is the one perceived best, over both others
+    wins = [_answer(u, rng, Scenario(sigma_op=0.3), [0, 1, 2], False)[0][0][0]
+            for _ in range(400)]
+    assert wins.count(1) > wins.count(2) > wins.count(0) > 0
+    # a perceived lead within the tie band: no preference among the three
+    prefs, ties = _answer(np.array([0.5, 0.5, 0.2]), rng,
+                          Scenario(sigma_op=1e-6, tie_band=0.01), [0, 1, 2], False)
+    assert prefs == [] and ties == [(0, 1), (0, 2), (1, 2)]
+
+
+def test_a_run_with_three_gaits_per_batch() -> None:
+    util = make_utility("bump", SPACE, np.random.default_rng(0))
+    run = run_one(SPACE, LearnerConfig(), util, 0, 6, Scenario(), n_per_iteration=3)
+    assert run.best_u.shape == (6,) and np.all((run.best_u >= 0) & (run.best_u <= 1))
 
 
 def test_botorch_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
