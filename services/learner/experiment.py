@@ -1086,10 +1086,12 @@ class ExperimentService:
                 msg = msg.model_copy(update={"operator": sender})
             if isinstance(msg, Undo):
                 with self._lock:
-                    return self._handle_undo(msg, now), None
+                    ack = self._handle_undo(msg, now)
+                return self._written(ack), None
             if isinstance(msg, (Label, Suggestion)):
                 with self._lock:
-                    return self._handle_feedback(msg, now), None
+                    ack = self._handle_feedback(msg, now)
+                return self._written(ack), None
             pref = msg
             assert iteration is not None
             with self._lock:
@@ -1114,10 +1116,10 @@ class ExperimentService:
                 self._tell(cur, preference=pref, payload=payload, received_at=now,
                            **feedback)
                 a_star = self._a_star_of(iteration)
-            return PreferenceAck(
+            return self._written(PreferenceAck(
                 experiment_id=self.experiment_id, message_id=message_id, iteration=iteration,
                 accepted=True, a_star=a_star, t_unix_s=now,
-            ), None
+            )), None
         except (ServiceUnavailableError, StaleRecordError) as exc:
             store_err = InputError(
                 "store", f"the preference could not be stored ({exc})",
@@ -1132,6 +1134,16 @@ class ExperimentService:
                 "payload", f"the service failed on this message ({type(exc).__name__})",
                 "report it with the payload excerpt; a well-formed preference still works")
             return self._rejection(bug, payload, key_expr, now, message_id, iteration)
+
+    def _written(self, ack: PreferenceAck) -> PreferenceAck:
+        """``ack``, once the store's Redis has written what it acknowledges to its append-only
+        file (:meth:`ExperimentStore.wait_written`): an acked answer then survives a crash of
+        the Redis process, even while a slow fsync holds Redis's writes back."""
+        if ack.accepted and not ack.duplicate and not self.store.wait_written():
+            log.warning("experiment %s: message %s acknowledged before Redis wrote it to its "
+                        "append-only file (its fsync is stalled)", self.experiment_id,
+                        ack.message_id)
+        return ack
 
     def _handle_undo(self, undo: Undo, now: float) -> PreferenceAck:
         """Apply (or acknowledge again) one :class:`Undo` (called with the lock held)."""

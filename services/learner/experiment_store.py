@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
@@ -60,6 +61,10 @@ class StaleRecordError(GaitprefError):
 
 #: ``appendfsync`` policies that lose at most about a second of acknowledged writes.
 DURABLE_FSYNC = ("everysec", "always")
+#: How long an acknowledgement waits for Redis to write it to its append-only file [s] (Redis
+#: holds a write back by at most 2 s under ``everysec``), and how often it looks [s].
+AOF_WRITE_WAIT_S = 3.0
+AOF_WRITE_POLL_S = 0.01
 #: The override of the durability check (``ExperimentSettings.require_durable_store``).
 REQUIRE_DURABLE_ENV = "GAITPREF_EXPERIMENT_REQUIRE_DURABLE_STORE"
 _DURABLE_FIX = (
@@ -196,6 +201,30 @@ class ExperimentStore:
         if self.require_durable:
             raise StoreNotDurableError("redis.appendonly", problem, _DURABLE_FIX)
         log.warning("%s (running anyway: %s=false)", problem, REQUIRE_DURABLE_ENV)
+
+    def wait_written(self, *, timeout_s: float = AOF_WRITE_WAIT_S) -> bool:
+        """Wait until Redis has written every command it acknowledged to its append-only file
+        (``INFO persistence`` ``aof_buffer_length`` 0, the buffer being first in, first out):
+        from then on a crash of the Redis process loses none of them. Under ``appendfsync
+        everysec`` Redis holds that write back by up to 2 s while a background fsync is slow
+        (a busy disk), and acknowledges meanwhile.
+
+        Returns:
+            True once written (at once without an append-only file: nothing to wait for),
+            False after ``timeout_s``.
+
+        Raises:
+            ServiceUnavailableError: Redis unreachable.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            info = self._call(lambda: self.client.info("persistence"), "info")
+            if (str(info.get("aof_enabled", 0)) != "1"
+                    or int(info.get("aof_buffer_length", 0)) == 0):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(AOF_WRITE_POLL_S)
 
     # ---- reading ---------------------------------------------------------------------------
     def existed(self, experiment_id: str) -> bool:

@@ -172,6 +172,7 @@ def test_the_learner_acl_user_is_checked_by_info_persistence(
             store = ExperimentStore(learner)
             assert store.persistence() == {"source": "INFO persistence",
                                            "aof_enabled": "1" if aof else "0"}
+            assert store.wait_written(timeout_s=5.0)  # INFO persistence as the learner
             if aof:
                 store.check_durable()
             else:
@@ -194,6 +195,8 @@ def test_an_acked_preference_survives_a_sigkill_of_redis(tmp_path: Path) -> None
                 "experiment_id": "e1", "iteration": 0, "message_id": "m-kept",
                 "pairs": [{"winner": "B", "loser": "A"}]}).encode())
             assert ack.accepted and err is None
+            # the ack waited for Redis to write it to its append-only file
+            assert int(server.client().info("persistence")["aof_buffer_length"]) == 0
         server.kill()  # SIGKILL right after the ack: no shutdown, no final fsync
         server.start()
         stored = ExperimentStore(server.client()).load("e1")
