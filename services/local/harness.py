@@ -25,7 +25,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from datetime import datetime
@@ -38,7 +38,10 @@ from shared.errors import ServiceUnavailableError
 from shared.schemas.gait import SolverOptions
 
 if TYPE_CHECKING:
+    from services.learner.experiment_settings import ExperimentSettings
+    from services.learner.experiment_store import ExperimentStore
     from shared.redis_client import RedisSettings
+    from shared.schemas.experiment import ExperimentRecord
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: ``python -m <this>`` is the ``gaitpref`` command line.
@@ -611,3 +614,50 @@ class TelemetryProbe:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+
+
+class ExperimentServiceThread:
+    """The experiment service of ``settings`` (``services.learner.experiment_node.run``) in a
+    thread of this process, stopped on exit; an error it raised fails the exit."""
+
+    def __init__(self, settings: ExperimentSettings) -> None:
+        self.stop = threading.Event()
+        self.result: dict[str, Any] = {}
+        self.thread = threading.Thread(target=self._run, args=(settings,), daemon=True)
+
+    def _run(self, settings: ExperimentSettings) -> None:
+        from services.learner.experiment_node import run
+
+        try:
+            self.result["record"] = run(settings=settings, stop=self.stop)
+        except Exception as exc:  # reported by __exit__
+            self.result["error"] = exc
+
+    def __enter__(self) -> Self:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop.set()
+        self.thread.join(timeout=60)
+        assert not self.thread.is_alive(), "the experiment service did not stop"
+        assert "error" not in self.result, self.result.get("error")
+
+
+def wait_record(store: ExperimentStore, experiment_id: str,
+                predicate: Callable[[ExperimentRecord], bool], timeout_s: float = 120.0, *,
+                period_s: float = 0.05) -> ExperimentRecord:
+    """The stored record of ``experiment_id`` once ``predicate`` holds for it, polled every
+    ``period_s``.
+
+    Raises:
+        TimeoutError: not within ``timeout_s`` (with the record as it last was).
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        rec = store.load(experiment_id)
+        if rec is not None and predicate(rec):
+            return rec
+        time.sleep(period_s)
+    raise TimeoutError(f"experiment {experiment_id}: condition not met in {timeout_s} s: "
+                       f"{store.load(experiment_id)}")

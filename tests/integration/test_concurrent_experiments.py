@@ -21,7 +21,6 @@ three operators, each its own zenoh session.
 from __future__ import annotations
 
 import os
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
@@ -31,10 +30,9 @@ from typing import Any
 import pytest
 
 from services.learner.experiment_node import ExperimentClient
-from services.learner.experiment_node import run as run_service
 from services.learner.experiment_settings import ExperimentSettings
 from services.learner.experiment_store import ExperimentStore
-from services.local.harness import free_port, wait_alive
+from services.local.harness import ExperimentServiceThread, free_port, wait_alive
 from services.local.router import RouterSettings, router_config
 from services.optimizer_worker.settings import OptimizerClientSettings
 from services.robot_bridge.bridge import Bridge
@@ -115,31 +113,6 @@ def worker(redis_server: str, module_worker_factory: Callable[..., Any]) -> Any:
     return module_worker_factory(redis_server, concurrency=2, solver_options=CHEAP)
 
 
-class Service:
-    """One experiment service in a thread, stopped on exit."""
-
-    def __init__(self, settings: ExperimentSettings) -> None:
-        self.stop = threading.Event()
-        self.result: dict[str, Any] = {}
-        self.thread = threading.Thread(target=self._run, args=(settings,), daemon=True)
-
-    def _run(self, settings: ExperimentSettings) -> None:
-        try:
-            self.result["record"] = run_service(settings=settings, stop=self.stop)
-        except Exception as exc:  # reported by __exit__
-            self.result["error"] = exc
-
-    def __enter__(self) -> Service:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.stop.set()
-        self.thread.join(timeout=60)
-        assert not self.thread.is_alive(), "an experiment service did not stop"
-        assert "error" not in self.result, self.result.get("error")
-
-
 def awaiting(rec: ExperimentRecord | None) -> bool:
     cur = None if rec is None else rec.current
     return cur is not None and cur.phase == "awaiting_preference"
@@ -165,7 +138,7 @@ def test_three_experiments_progress_and_keep_their_answers_apart(
     t0 = time.monotonic()
     with ExitStack() as stack:
         for k, eid in enumerate(eids):
-            stack.enter_context(Service(ExperimentSettings(
+            stack.enter_context(ExperimentServiceThread(ExperimentSettings(
                 experiment_id=eid, redis=rs,
                 optimizer=OptimizerClientSettings(redis=rs, solver_options=CHEAP),
                 zenoh=net.settings("learner"), robot_id=f"robot-{eid}", random_seed=k,

@@ -20,7 +20,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -28,10 +27,15 @@ from typing import Any
 
 import pytest
 
-from services.learner.experiment_node import run as run_service
 from services.learner.experiment_settings import ExperimentSettings
 from services.learner.experiment_store import ExperimentStore
-from services.local.harness import CLI_MODULE, REPO_ROOT, EmbeddedRobot
+from services.local.harness import (
+    CLI_MODULE,
+    REPO_ROOT,
+    EmbeddedRobot,
+    ExperimentServiceThread,
+    wait_record,
+)
 from services.optimizer_worker.settings import OptimizerClientSettings
 from shared.action_space import ActionSpace
 from shared.redis_client import RedisSettings
@@ -119,31 +123,6 @@ def _kill(pid: int, *, group: bool) -> None:
             time.sleep(0.05)
 
 
-class Service:
-    """The experiment service of ``settings`` in a thread, stopped on exit."""
-
-    def __init__(self, settings: ExperimentSettings) -> None:
-        self.stop = threading.Event()
-        self.result: dict[str, Any] = {}
-        self.thread = threading.Thread(target=self._run, args=(settings,), daemon=True)
-
-    def _run(self, settings: ExperimentSettings) -> None:
-        try:
-            self.result["record"] = run_service(settings=settings, stop=self.stop)
-        except Exception as exc:  # reported by __exit__
-            self.result["error"] = exc
-
-    def __enter__(self) -> Service:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.stop.set()
-        self.thread.join(timeout=60)
-        assert not self.thread.is_alive(), "the experiment service did not stop"
-        assert "error" not in self.result, self.result.get("error")
-
-
 @pytest.fixture(scope="module")
 def worker(redis_server: str, module_worker_factory: Callable[..., Any]) -> Any:
     return module_worker_factory(redis_server, concurrency=1, solver_options=CHEAP)
@@ -153,18 +132,6 @@ def worker(redis_server: str, module_worker_factory: Callable[..., Any]) -> Any:
 def robot() -> Iterator[EmbeddedRobot]:
     with EmbeddedRobot.running(robot_id="amber-console") as rig:
         yield rig
-
-
-def wait_record(store: ExperimentStore, eid: str, predicate: Callable[[ExperimentRecord], bool],
-                timeout_s: float = 120.0) -> ExperimentRecord:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        rec = store.load(eid)
-        if rec is not None and predicate(rec):
-            return rec
-        time.sleep(0.1)
-    raise AssertionError(f"experiment {eid}: condition not met in {timeout_s} s: "
-                         f"{store.load(eid)}")
 
 
 def prompt_with_two(rec: ExperimentRecord) -> bool:
@@ -199,7 +166,7 @@ def test_the_console_answers_stops_and_shows_acks(
     tmux = Tmux(tmp_path / "tmux.sock", command)
     try:
         tmux.wait_screen(lambda s: "waiting for its state" in s, what="the console's start")
-        with Service(settings):
+        with ExperimentServiceThread(settings):
             # the prompt: both gaits walked, their summaries and the last trial's telemetry
             rec = wait_record(store, eid, prompt_with_two, timeout_s=180.0)
             cur = rec.current

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import threading
-import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from pathlib import Path
@@ -32,7 +31,12 @@ from services.learner.experiment_node import run as run_service
 from services.learner.experiment_settings import ExperimentSettings
 from services.learner.experiment_store import ExperimentStore
 from services.learner.linecospar import LineCoSparNLP
-from services.local.harness import EmbeddedRobot, ManagedProcess, gaitpref_process
+from services.local.harness import (
+    EmbeddedRobot,
+    ManagedProcess,
+    gaitpref_process,
+    wait_record,
+)
 from services.optimizer_worker.settings import OptimizerClientSettings
 from shared.redis_client import RedisSettings
 from shared.schemas.experiment import ExperimentRecord, Preference, PreferencePair
@@ -64,19 +68,6 @@ def client(robot: EmbeddedRobot) -> Iterator[Any]:
 
     with ExitStack() as stack:
         yield make
-
-
-def wait_record(store: ExperimentStore, experiment_id: str,
-                predicate: Callable[[ExperimentRecord], bool], timeout_s: float = 180.0
-                ) -> ExperimentRecord:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        rec = store.load(experiment_id)
-        if rec is not None and predicate(rec):
-            return rec
-        time.sleep(0.05)
-    raise TimeoutError(f"experiment {experiment_id}: condition not met in {timeout_s} s: "
-                       f"{store.load(experiment_id)}")
 
 
 def awaiting(rec: ExperimentRecord) -> bool:
@@ -170,7 +161,8 @@ def test_preferences_from_an_independent_client(
         expected = expected_next_batch(rec, pref)
         ack = operator.prefer(pref, timeout_s=15.0)
         assert ack.accepted and not ack.duplicate and ack.a_star is not None
-        told = wait_record(store, eid, lambda r: len(r.iterations) > state.iteration + 1)
+        told = wait_record(store, eid, lambda r: len(r.iterations) > state.iteration + 1,
+                           timeout_s=180.0)
         it = told.iterations[state.iteration]
         assert it.phase == "told" and it.preference is not None
         assert it.preference.message_id == pref.message_id and it.a_star == ack.a_star

@@ -14,7 +14,6 @@ and run under a test operator's override (``allow_uncertified_gaits``).
 from __future__ import annotations
 
 import os
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
@@ -27,11 +26,15 @@ import redis
 from services.learner.experiment import make_learner
 from services.learner.experiment_adapters import CelerySolveClient
 from services.learner.experiment_node import ExperimentClient
-from services.learner.experiment_node import run as run_service
 from services.learner.experiment_settings import ExperimentSettings
 from services.learner.experiment_store import ExperimentStore
 from services.learner.linecospar import LineCoSparNLP
-from services.local.harness import EmbeddedRobot, RedisServer
+from services.local.harness import (
+    EmbeddedRobot,
+    ExperimentServiceThread,
+    RedisServer,
+    wait_record,
+)
 from services.optimizer_worker.cache import GaitCache
 from services.optimizer_worker.settings import OptimizerClientSettings
 from shared import keys
@@ -102,42 +105,6 @@ def settings_for(eid: str, redis_url: str, robot: EmbeddedRobot, **overrides: An
     return ExperimentSettings(**{**base, **overrides})
 
 
-class Service:
-    """The experiment service of ``settings`` in a thread, stopped on exit."""
-
-    def __init__(self, settings: ExperimentSettings) -> None:
-        self.stop = threading.Event()
-        self.result: dict[str, Any] = {}
-        self.thread = threading.Thread(target=self._run, args=(settings,), daemon=True)
-
-    def _run(self, settings: ExperimentSettings) -> None:
-        try:
-            self.result["record"] = run_service(settings=settings, stop=self.stop)
-        except Exception as exc:  # reported by __exit__
-            self.result["error"] = exc
-
-    def __enter__(self) -> Service:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop.set()
-        self.thread.join(timeout=60)
-        assert not self.thread.is_alive()
-        assert "error" not in self.result, self.result.get("error")
-
-
-def wait_record(store: ExperimentStore, eid: str, predicate: Callable[[ExperimentRecord], bool],
-                timeout_s: float = 120.0) -> ExperimentRecord:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        rec = store.load(eid)
-        if rec is not None and predicate(rec):
-            return rec
-        time.sleep(0.05)
-    raise TimeoutError(f"{eid}: condition not met in {timeout_s} s: {store.load(eid)}")
-
-
 def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -202,7 +169,7 @@ def test_a_presolve_hit_is_served_without_solving_again(
     store = ExperimentStore.from_url(redis_url)
     settings = settings_for(eid, redis_url, robot, random_seed=3)
     gait_id = CelerySolveClient(settings.optimizer).gait_id
-    with ExperimentClient(sessions(), eid) as operator, Service(settings):
+    with ExperimentClient(sessions(), eid) as operator, ExperimentServiceThread(settings):
         rec = wait_record(store, eid, awaiting(0))
         walking = [t.slot for t in rec.iterations[0].trials if t.walked]
         assert walking == ["A", "B"], rec.iterations[0].trials  # else nothing to compare
@@ -249,7 +216,7 @@ def test_a_stale_presolve_is_cancelled_and_never_sent_to_the_robot(
         keys.robot_key(robot.robot_id, keys.GAIT_LEAF),
         lambda s: commands.append(GaitCommand.model_validate_json(s.payload.to_bytes())))
     try:
-        with ExperimentClient(sessions(), eid) as operator, Service(settings):
+        with ExperimentClient(sessions(), eid) as operator, ExperimentServiceThread(settings):
             # once the batch is solved (the pre-solves are being submitted), real solves of
             # other gaits take the workers first: some pre-solves are surely unfinished when
             # the answer comes
@@ -307,7 +274,7 @@ def test_a_gait_runs_as_soon_as_it_is_ready_while_the_other_solves(
     got = list(solver.submit([first[1]]).as_completed(timeout_s=120))
     assert got[0].success, got
     assert not r.exists(solver.gait_id(first[0]))
-    with ExperimentClient(sessions(), eid) as operator, Service(settings):
+    with ExperimentClient(sessions(), eid) as operator, ExperimentServiceThread(settings):
         rec = wait_record(store, eid, lambda x: x.current is not None and all(
             t.trial_done for t in x.current.trials))
         states = list(operator.states)
