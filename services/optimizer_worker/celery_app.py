@@ -35,7 +35,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Self
 
 from celery import Celery, signals
 from celery.worker import control
@@ -121,36 +121,40 @@ def restrict_remote_control(handlers: dict[str, Any] | None = None) -> list[str]
     return removed
 
 
-class Heartbeat:
-    """A thread that sets :func:`shared.keys.worker_heartbeat_key` of ``node`` to the time
-    every ``period_s`` seconds, with a TTL of ``ttl_s`` (deleted on :meth:`stop`).
+class _LiveKey:
+    """A thread of the main process that sets ``key`` to the time every ``period_s`` seconds
+    with a TTL (:meth:`tick`; a broker away is logged and retried next period, the key then
+    expires), deleted on :meth:`stop`."""
 
-    Args:
-        client: a redis-py client of the broker database.
-        node: the Celery node name (``name@host``).
-    """
+    #: What the key is, for the log.
+    what = "key"
 
-    def __init__(self, client: Any, node: str, *, period_s: float = HEARTBEAT_PERIOD_S,
-                 ttl_s: float = HEARTBEAT_TTL_S) -> None:
+    def __init__(self, client: Any, key: str, *, period_s: float, ttl_s: float) -> None:
         self.client = client
-        self.key = keys.worker_heartbeat_key(node)
+        self.key = key
         self.period_s = period_s
-        self.ttl_ms = int(ttl_s * 1000)
+        self.ttl_ms = max(1, int(ttl_s * 1000))
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="gaitpref-heartbeat", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"gaitpref-{self.what}",
+                                        daemon=True)
 
     def beat(self) -> None:
         self.client.set(self.key, f"{time.time():.3f}", px=self.ttl_ms)
 
+    def tick(self) -> object:
+        """One period's work: set the key."""
+        self.beat()
+        return None
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                self.beat()
-            except TRANSIENT_REDIS_ERRORS as exc:  # the broker is away: the key expires
-                log.warning("heartbeat %s not written: %s", self.key, exc)
+                self.tick()
+            except TRANSIENT_REDIS_ERRORS as exc:  # the broker is away: retried next period
+                log.warning("%s %s not written: %s", self.what, self.key, exc)
             self._stop.wait(self.period_s)
 
-    def start(self) -> Heartbeat:
+    def start(self) -> Self:
         self._thread.start()
         return self
 
@@ -161,7 +165,24 @@ class Heartbeat:
             self.client.delete(self.key)
 
 
-class Lease:
+class Heartbeat(_LiveKey):
+    """A thread that sets :func:`shared.keys.worker_heartbeat_key` of ``node`` to the time
+    every ``period_s`` seconds, with a TTL of ``ttl_s`` (deleted on :meth:`stop`).
+
+    Args:
+        client: a redis-py client of the broker database.
+        node: the Celery node name (``name@host``).
+    """
+
+    what = "heartbeat"
+
+    def __init__(self, client: Any, node: str, *, period_s: float = HEARTBEAT_PERIOD_S,
+                 ttl_s: float = HEARTBEAT_TTL_S) -> None:
+        super().__init__(client, keys.worker_heartbeat_key(node), period_s=period_s,
+                         ttl_s=ttl_s)
+
+
+class Lease(_LiveKey):
     """A worker instance's lease, its record of the messages it received, and the re-queueing
     of the unacknowledged messages of expired leases (a thread of the main process).
 
@@ -181,27 +202,24 @@ class Lease:
             kombu's own sweep re-queues the message).
     """
 
+    what = "lease"
+
     def __init__(self, client: Any, node: str, *, unacked_index_key: str,
                  restore: Callable[[str], None], ttl_s: float, period_s: float,
                  held_ttl_s: float, clock: Callable[[], float] = time.monotonic) -> None:
-        self.client = client
         self._clock = clock
         self.ttl_s = ttl_s
         #: ``clock()`` of the first of the unbroken run of successful renewals (None: the last
         #: one failed).
         self._renewed_since: float | None = None
         self.instance = f"{node}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
-        self.key = keys.lease_key(self.instance)
         self.unacked_index_key = unacked_index_key
         self.restore = restore
-        self.ttl_ms = max(1, int(ttl_s * 1000))
-        self.period_s = period_s
         self.held_ms = max(1, int(held_ttl_s * 1000))
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="gaitpref-lease", daemon=True)
+        super().__init__(client, keys.lease_key(self.instance), period_s=period_s, ttl_s=ttl_s)
 
     def renew(self) -> None:
-        self.client.set(self.key, f"{time.time():.3f}", px=self.ttl_ms)
+        self.beat()
 
     def hold(self, delivery_tag: str) -> None:
         """Record that this instance received the message ``delivery_tag`` (best effort: an
@@ -255,23 +273,6 @@ class Lease:
             return []
         return self.reap()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.tick()
-            except TRANSIENT_REDIS_ERRORS as exc:  # the broker is away: retried next period
-                log.warning("lease %s not renewed / reaped: %s", self.key, exc)
-            self._stop.wait(self.period_s)
-
-    def start(self) -> Lease:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=self.period_s + 5)
-        with contextlib.suppress(*TRANSIENT_REDIS_ERRORS):
-            self.client.delete(self.key)
 
 
 def _kombu_restorer(app: Celery) -> tuple[str, Callable[[str], None]]:
