@@ -213,13 +213,6 @@ def undo_for(model: ConsoleModel, *, operator: str = "",
     return Undo(experiment_id=model.experiment_id, operator=operator, reason=reason)
 
 
-def describe_preference(pref: Preference) -> str:
-    if pref.no_preference:
-        return f"iteration {pref.iteration}: no preference"
-    return f"iteration {pref.iteration}: " + ", ".join(f"{p.winner}>{p.loser}"
-                                                       for p in pref.pairs)
-
-
 def describe_ack(ack: PreferenceAck, pref: Preference | Undo | Label | Suggestion | None = None
                  ) -> str:
     """One line: the service's acknowledgement of an answer, or its rejection with the reason."""
@@ -681,24 +674,7 @@ def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
             self._answer(None)
 
         def _answer(self, winner: str | None) -> None:
-            try:
-                pref = preference_for(model.state, winner, operator=operator)
-            except InputError as exc:
-                model.note(f"not sent: {exc}")
-                self.redraw()
-                return
-            model.note(f"sent: {describe_preference(pref)}; waiting for the ack ...")
-            self.redraw()
-
-            def send() -> None:
-                try:
-                    ack = link.prefer(pref, timeout_s=ack_timeout_s)
-                except ServiceUnavailableError as exc:
-                    model.note(f"no ack: {exc}")
-                    return
-                model.note(describe_ack(ack, pref))
-
-            self.run_worker(send, thread=True, exit_on_error=False)
+            self._send(lambda: preference_for(model.state, winner, operator=operator))
 
         def action_undo(self) -> None:
             self._send(lambda: undo_for(model, operator=operator))
@@ -713,7 +689,9 @@ def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
             model.note(f"suggestions now on {model.next_dimension()} (<- less, -> more)")
             self.redraw()
 
-        def _send(self, build: Callable[[], Undo | Label | Suggestion]) -> None:
+        def _send(self, build: Callable[[], Preference | Undo | Label | Suggestion]) -> None:
+            """Build one message (a reason not to is shown instead), send it on the operator's
+            key from a worker thread and show the service's answer."""
             from services.learner.operator_client import describe_message
 
             try:
@@ -727,7 +705,8 @@ def build_app(link: Any, *, operator: str = "", ack_timeout_s: float = 10.0,
 
             def send() -> None:
                 try:
-                    ack = link.send(msg, timeout_s=ack_timeout_s)
+                    ack = (link.prefer(msg, timeout_s=ack_timeout_s) if isinstance(msg, Preference)
+                           else link.send(msg, timeout_s=ack_timeout_s))
                 except ServiceUnavailableError as exc:
                     model.note(f"no ack: {exc}")
                     return
