@@ -15,12 +15,11 @@ Optional: needs the ``bench`` extra (torch, CPU build, and botorch); imported on
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
 
-from benchmarks.learning_bench import FloatArray, Run, Scenario, Utility, _answer, _stability
+from benchmarks.learning_bench import FloatArray, Run, Scenario, Utility, drive
 from shared.action_space import ActionSpace
 
 
@@ -122,31 +121,9 @@ def run_botorch(
     A failed gait (any kind) gives no comparison; a "no preference" gives none either.
     """
     peer = _Peer(space, seed, restarts, raw_samples)
-    op_rng = np.random.default_rng(10_000 + seed)
-    fail_rng = np.random.default_rng(20_000 + seed)
-    best_u, samp_u, times = np.empty(iters), np.empty(iters), np.empty(iters)
-    cpu = np.empty(iters)
-    best_actions: list[FloatArray] = []
-    n_ties = 0
-    for i in range(iters):
-        c0, t0 = time.process_time(), time.perf_counter()
-        batch = peer.ask()
-        c1, t1 = time.process_time(), time.perf_counter()
-        u = util(np.asarray(batch))
-        fails = [k for k in range(len(batch)) if fail_rng.random() < sc.fail_rate]
-        if i == 0:
-            fails = []
-        walking = [k for k in range(len(batch)) if k not in fails]
-        prefs, ties = _answer(u, op_rng, sc, walking, False)
-        n_ties += ties is not None and len(ties) > 0
-        c2, t2 = time.process_time(), time.perf_counter()
-        peer.tell(batch, prefs, walking)
-        c3, t3 = time.process_time(), time.perf_counter()
-        times[i] = (t1 - t0) + (t3 - t2)
-        cpu[i] = (c1 - c0) + (c3 - c2)
-        samp_u[i] = float(np.mean(u))
-        best = peer.best()
-        best_actions.append(best)
-        best_u[i] = float(util(best[None, :])[0])
-    changed, worse2 = _stability(best_actions, best_u)
-    return Run(best_u, samp_u, times, changed, worse2, n_ties / iters, cpu)
+
+    def tell(batch: list[FloatArray], prefs: list[tuple[int, int]],
+             _ties: list[tuple[int, int]] | None, fails: list[int]) -> None:
+        peer.tell(batch, prefs, [k for k in range(len(batch)) if k not in fails])
+
+    return drive(peer.ask, tell, peer.best, util, seed, iters, sc)

@@ -233,6 +233,35 @@ def run_one(
     sc = sigma_op if isinstance(sigma_op, Scenario) else Scenario(sigma_op=float(sigma_op))
     learner = LineCoSparNLP(space, n_per_iteration=n_per_iteration, random_seed=seed,
                             config=cfg)
+    def tell(batch: list[FloatArray], prefs: list[tuple[int, int]],
+             ties: list[tuple[int, int]] | None, fails: list[int]) -> None:
+        kw: dict[str, object] = {}
+        if fails:
+            key = {"fell": "failed", "solve_failed": "solve_failed", "timed_out": "timed_out"}
+            kw[key[sc.fail_as]] = fails
+            if ties is None and not prefs:
+                ties = []
+        learner.tell(prefs, ties=ties, **kw)
+
+    return drive(learner.ask, tell, learner.best, util, seed, iters, sc, coin_flips=coin_flips)
+
+
+def drive(
+    ask: Callable[[], list[FloatArray]],
+    tell: Callable[[list[FloatArray], list[tuple[int, int]], list[tuple[int, int]] | None,
+                    list[int]], None],
+    best: Callable[[], FloatArray],
+    util: Utility,
+    seed: int,
+    iters: int,
+    sc: Scenario,
+    *,
+    coin_flips: bool = False,
+) -> Run:
+    """``iters`` iterations of one learner against the simulated operator: ``ask()`` a batch,
+    fail gaits at random (``sc.fail_rate``; never in the first batch), ``tell(batch, prefs,
+    ties, failed)`` the operator's answer on the others, then score ``best()``. The operator's
+    and the failures' random streams depend on ``seed`` only: every method sees the same."""
     op_rng = np.random.default_rng(10_000 + seed)
     fail_rng = np.random.default_rng(20_000 + seed)
     best_u = np.empty(iters)
@@ -243,7 +272,7 @@ def run_one(
     n_ties = 0
     for i in range(iters):
         c0, t0 = time.process_time(), time.perf_counter()
-        batch = learner.ask()
+        batch = ask()
         c1, t1 = time.process_time(), time.perf_counter()
         u = util(np.asarray(batch))
         fails = [k for k in range(len(batch)) if fail_rng.random() < sc.fail_rate]
@@ -252,21 +281,15 @@ def run_one(
         walking = [k for k in range(len(batch)) if k not in fails]
         prefs, ties = _answer(u, op_rng, sc, walking, coin_flips)
         n_ties += ties is not None and len(ties) > 0
-        kw: dict[str, object] = {}
-        if fails:
-            key = {"fell": "failed", "solve_failed": "solve_failed", "timed_out": "timed_out"}
-            kw[key[sc.fail_as]] = fails
-            if ties is None and not prefs:
-                ties = []
         c2, t2 = time.process_time(), time.perf_counter()
-        learner.tell(prefs, ties=ties, **kw)
+        tell(batch, prefs, ties, fails)
         c3, t3 = time.process_time(), time.perf_counter()
         times[i] = (t1 - t0) + (t3 - t2)
         cpu[i] = (c1 - c0) + (c3 - c2)
         samp_u[i] = float(np.mean(u))
-        best = learner.best()
-        best_actions.append(best)
-        best_u[i] = float(util(best[None, :])[0])
+        a_star = best()
+        best_actions.append(a_star)
+        best_u[i] = float(util(a_star[None, :])[0])
     changed, worse2 = _stability(best_actions, best_u)
     return Run(best_u, samp_u, times, changed, worse2, n_ties / iters, cpu)
 
