@@ -9,7 +9,10 @@ exception escape: a malformed message is answered, logged and stored, never a cr
 :func:`run` builds everything from :class:`ExperimentSettings` (Redis store, Celery solve client,
 zenoh session, robot client) and runs the service until stopped, with a
 :class:`services.learner.telemetry_recorder.TelemetryRecorder` keeping the telemetry of the
-experiment's trials in its store.
+experiment's trials in its store. Every message taken in is answered: closing the node waits for
+the handlers still running (the last answer of an experiment ends its run while its handler is
+publishing the acknowledgement), and a finished experiment's service keeps answering for
+``ExperimentSettings.finished_linger_s`` before it exits.
 """
 
 from __future__ import annotations
@@ -38,6 +41,10 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("gaitpref.experiment")
 
+#: How long closing the node waits for the handlers still answering a message [s] (a handler
+#: waits at most ``ExperimentStore.wait_written``'s 3 s for Redis, plus the store's calls).
+HANDLER_DRAIN_S = 15.0
+
 T = TypeVar("T")
 
 
@@ -54,8 +61,11 @@ class ExperimentNode:
         self.service = service
         eid = service.experiment_id
         self.key = {leaf: keys.experiment_key(eid, leaf) for leaf in keys.EXPERIMENT_LEAVES}
-        self._entities: list[Any] = []
+        self._intake: list[Any] = []  # subscribers and the queryable: undeclared first
+        self._entities: list[Any] = []  # the publishers: undeclared once the handlers are done
         self._pub_lock = threading.Lock()
+        self._idle = threading.Condition()
+        self._in_flight = 0
         self.handled = 0
 
     def start(self) -> ExperimentNode:
@@ -67,13 +77,24 @@ class ExperimentNode:
         # the bare key (open deployments) and every operator's own preference/<operator>
         for pref_key in (k[keys.EXPERIMENT_PREFERENCE_LEAF],
                          f"{k[keys.EXPERIMENT_PREFERENCE_LEAF]}/*"):
-            self._entities.append(s.declare_subscriber(pref_key, self._on_preference))
-        self._entities.append(s.declare_queryable(k[keys.EXPERIMENT_STATE_LEAF], self._on_query))
+            self._intake.append(s.declare_subscriber(pref_key, self._on_preference))
+        self._intake.append(s.declare_queryable(k[keys.EXPERIMENT_STATE_LEAF], self._on_query))
         self.service._on_state = self.publish_state
         return self
 
     def close(self) -> None:
+        """Stop taking messages in, let the handlers still running publish their answers (at
+        most :data:`HANDLER_DRAIN_S`), then undeclare the publishers."""
         self.service._on_state = None
+        undeclare_all(self._intake)
+        deadline = time.monotonic() + HANDLER_DRAIN_S
+        with self._idle:
+            while self._in_flight and (left := deadline - time.monotonic()) > 0:
+                self._idle.wait(left)
+            if self._in_flight:
+                log.warning("experiment %s: %d message(s) still being handled after %g s; "
+                            "closing without their answers", self.service.experiment_id,
+                            self._in_flight, HANDLER_DRAIN_S)
         undeclare_all(self._entities)
 
     def __enter__(self) -> ExperimentNode:
@@ -87,6 +108,16 @@ class ExperimentNode:
             self._pub_state.put(state.model_dump_json())
 
     def _on_preference(self, sample: zenoh.Sample) -> None:
+        with self._idle:
+            self._in_flight += 1
+        try:
+            self._answer(sample)
+        finally:
+            with self._idle:
+                self._in_flight -= 1
+                self._idle.notify_all()
+
+    def _answer(self, sample: zenoh.Sample) -> None:
         try:
             payload = sample.payload.to_bytes()
         except Exception:  # an unreadable sample is itself malformed
@@ -156,8 +187,12 @@ def run(
             config=settings.experiment_config(),
             on_event=on_event,
         )
+        stop = stop or threading.Event()
         with ExperimentNode(session, service):
-            return service.run(stop=stop)
+            record = service.run(stop=stop)
+            if record.status == "finished":  # the last answer's ack on its way, a repeat of it
+                stop.wait(settings.finished_linger_s)
+            return record
 
 
 class ExperimentClient(JsonInbox):

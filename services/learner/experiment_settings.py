@@ -61,6 +61,9 @@ class ExperimentSettings(BaseSettings):
     #: Refuse to run on a Redis of the records without an append-only file fsynced at least
     #: every second (``ExperimentStore.check_durable``); False only for a throwaway experiment.
     require_durable_store: bool = True
+    #: Once the experiment is finished, how long the service keeps answering before it exits
+    #: [s]: the last answer's acknowledgement gets out, a repeat of it is acknowledged again.
+    finished_linger_s: Annotated[float, Field(ge=0)] = 2.0
 
     def check_safe(self) -> None:
         """Refuse an unsafe deployed profile at start-up: the ``deployed`` profile of the

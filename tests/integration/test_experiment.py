@@ -6,6 +6,8 @@ sending preferences.
 * a preference from an independent client session is accepted and told;
 * a malformed preference is answered with an error naming the field, and the stored experiment
   is unchanged;
+* the answer that finishes the experiment is acknowledged, though it ends the service's run while
+  its handler still waits for Redis to write it;
 * the service killed with SIGKILL and started again resumes from Redis: the prompt it was
   showing, then exactly the next batch an uninterrupted learner proposes.
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from pathlib import Path
@@ -176,6 +179,51 @@ def test_preferences_from_an_independent_client(
         thread.join(timeout=120)
     assert not thread.is_alive()
     assert "error" not in result, result.get("error")
+
+
+def test_the_last_answer_is_acknowledged_though_it_ends_the_run(
+    redis_server: str, worker: Any, robot: EmbeddedRobot, client: Callable[[str], Any],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The last answer finishes the experiment, and the run returns while that answer's handler
+    is still waiting for Redis to write it: closing the node waits for the handler, and the
+    acknowledgement gets out. No lingering here (``finished_linger_s=0``): the wait alone does
+    it."""
+    from services.learner.experiment import ExperimentService
+
+    written = ExperimentService._written
+
+    def slow_write(self: ExperimentService, ack: Any) -> Any:
+        time.sleep(1.0)  # a slow append-only-file write (wait_written waits up to 3 s)
+        return written(self, ack)
+
+    monkeypatch.setattr(ExperimentService, "_written", slow_write)
+    eid = f"it-last-{os.getpid()}"
+    store = ExperimentStore.from_url(redis_server)
+    operator = client(eid)
+    settings = service_settings(eid, redis_server, robot, random_seed=0, max_iterations=1,
+                                finished_linger_s=0.0)
+    done = threading.Event()
+    result: dict[str, Any] = {}
+
+    def serve() -> None:
+        try:
+            result["record"] = run_service(settings=settings)
+        except Exception as exc:  # reported by the assertions below
+            result["error"] = exc
+        done.set()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        rec = wait_record(store, eid, awaiting, timeout_s=240)
+        ack = operator.prefer(preference_for(rec), timeout_s=15.0)
+        assert ack.accepted and not ack.duplicate
+        assert done.wait(30.0), "the service did not end after the last iteration"
+    finally:
+        thread.join(timeout=60)
+    assert "error" not in result, result.get("error")
+    assert result["record"].status == "finished" and result["record"].iterations_done == 1
 
 
 def test_killed_service_resumes_from_redis(
