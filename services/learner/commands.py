@@ -71,6 +71,12 @@ def experiment_run(
         typer.Option("--presolve-next/--no-presolve-next",
                      help="pre-solve the next batch of every possible answer (default: on)"),
     ] = None,
+    feasibility_map: Annotated[
+        bool | None,
+        typer.Option("--feasibility-map/--no-feasibility-map",
+                     help="a new experiment leaves out the actions gaitpref precompute found "
+                     "infeasible (default: on)"),
+    ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Run the experiment service (resumes the experiment if it is stored)."""
@@ -81,7 +87,7 @@ def experiment_run(
         experiment_id=experiment_id, redis_url=redis_url, broker_url=broker, robot_id=robot_id,
         max_iterations=iterations, n_per_iteration=n_per_iteration, random_seed=seed,
         learner=learner, trial_steps=trial_steps, presolve_next=presolve_next,
-        zenoh={"connect": connect},
+        use_feasibility_map=feasibility_map, zenoh={"connect": connect},
     )
     settings = build_settings(ExperimentSettings, overrides)
     configure_logging(verbose=verbose)

@@ -301,6 +301,10 @@ class ExperimentService:
         on_event: progress callback ``(event, record)``: ``proposed``, ``solved``,
             ``trial``, ``aborted`` (an attempt given up, see :class:`AbortedAttempt`),
             ``awaiting``, ``told``, ``finished``.
+        known_infeasible: actions a *new* experiment leaves out of its proposals (e.g. a
+            precompute's feasibility map, :meth:`LineCoSparNLP.set_known_infeasible`); in its
+            initial learner state, so an undo's replay keeps them. A stored experiment keeps
+            its own.
     """
 
     def __init__(
@@ -315,6 +319,7 @@ class ExperimentService:
         clock: Callable[[], float] = time.time,
         on_state: StateCallback | None = None,
         on_event: EventCallback | None = None,
+        known_infeasible: Sequence[Sequence[float]] = (),
     ) -> None:
         keys.experiment_key(experiment_id, keys.EXPERIMENT_STATE_LEAF)  # validates the id
         self.experiment_id = experiment_id
@@ -324,6 +329,7 @@ class ExperimentService:
         self.space = space or ActionSpace.paper_default()
         self.clock = clock
         self._new_config = config or ExperimentConfig()
+        self._new_known_infeasible = [list(a) for a in known_infeasible]
         self._on_state = on_state
         self._on_event = on_event
         self._lock = threading.RLock()
@@ -377,6 +383,8 @@ class ExperimentService:
             rec = self.store.load(self.experiment_id)
             if rec is None:
                 learner = make_learner(self._new_config, self.space)
+                if self._new_known_infeasible:  # in the initial state: replayed exactly
+                    learner.set_known_infeasible(self._new_known_infeasible)
                 now = self.clock()
                 rec = self.store.save(
                     ExperimentRecord(
@@ -388,7 +396,10 @@ class ExperimentService:
                         initial_learner_state=learner.state_dict(),
                     )
                 )
-                log.info("experiment %s created", self.experiment_id)
+                log.info("experiment %s created%s", self.experiment_id,
+                         f" ({len(self._new_known_infeasible)} actions known infeasible from "
+                         "the feasibility map left out of its proposals)"
+                         if self._new_known_infeasible else "")
             else:
                 learner = LineCoSparNLP.from_state(rec.learner_state)
                 if rec.config != self._new_config:

@@ -12,11 +12,13 @@ solve that failed only for lack of time is told apart from a genuine failure
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator, Sequence
 
 from services.learner.experiment import SolvedGait
 from services.optimizer_worker.client import (
     BatchHandle,
+    feasibility_map_of,
     gait_cache,
     make_client_app,
     submit_batch,
@@ -25,6 +27,8 @@ from services.optimizer_worker.settings import OptimizerClientSettings
 from shared.action_space import ActionSpace
 from shared.robot_model import AmberParams
 from shared.schemas.gait import TIMED_OUT_ERROR_PREFIX
+
+log = logging.getLogger("gaitpref.experiment")
 
 
 class CeleryBatch:
@@ -89,6 +93,25 @@ class CelerySolveClient:
             self.params.model_id, self.settings.solver_options.options_hash(), list(action)
         )
         return key.id
+
+    def known_infeasible(self) -> list[list[float]]:
+        """The actions ``gaitpref precompute`` found infeasible for the gaits this client
+        requests (failed to solve or failed their certificate; never those that only timed
+        out): the stored :class:`~shared.schemas.feasibility.FeasibilityMap` of this robot
+        model and these solver options. Empty without a map, or with a map of another action
+        space (logged).
+
+        Raises:
+            ServiceUnavailableError: the cache's Redis is unreachable.
+        """
+        fmap = feasibility_map_of(self.settings, params=self.params)
+        if fmap is None:
+            return []
+        if fmap.space != self.space:
+            log.warning("the feasibility map %s is of another action space: not used",
+                        fmap.options_hash)
+            return []
+        return [list(map(float, a)) for a in fmap.infeasible_actions]
 
     def submit(
         self, actions: Sequence[Sequence[float]], *, speculative: bool = False

@@ -186,6 +186,7 @@ def run(
             robot=robot,
             config=settings.experiment_config(),
             on_event=on_event,
+            known_infeasible=solver.known_infeasible() if settings.use_feasibility_map else (),
         )
         stop = stop or threading.Event()
         with ExperimentNode(session, service):

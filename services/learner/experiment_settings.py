@@ -61,6 +61,10 @@ class ExperimentSettings(BaseSettings):
     #: Refuse to run on a Redis of the records without an append-only file fsynced at least
     #: every second (``ExperimentStore.check_durable``); False only for a throwaway experiment.
     require_durable_store: bool = True
+    #: A new experiment leaves out of its proposals the actions the feasibility map of
+    #: ``gaitpref precompute`` (same robot model and solver options) records as infeasible
+    #: (``LineCoSparNLP.set_known_infeasible``); a resumed experiment keeps its own set.
+    use_feasibility_map: bool = True
     #: Once the experiment is finished, how long the service keeps answering before it exits
     #: [s]: the last answer's acknowledgement gets out, a repeat of it is acknowledged again.
     finished_linger_s: Annotated[float, Field(ge=0)] = 2.0

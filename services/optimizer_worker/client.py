@@ -62,11 +62,13 @@ from shared.keys import (
     SOLVE_QUEUE,
     SOLVE_TASK_NAME,
     SPECULATIVE_SOLVE_PRIORITY,
+    feasibility_key,
     solve_cancel_key,
     solve_wanted_key,
 )
 from shared.redis_client import TRANSIENT_REDIS_ERRORS, redis_client
 from shared.robot_model import AmberParams
+from shared.schemas.feasibility import FeasibilityMap
 from shared.schemas.gait import GaitRequest, GaitResult, SolverOptions
 
 _UNAVAILABLE_ERRORS: tuple[type[Exception], ...] = (*TRANSIENT_REDIS_ERRORS, OperationalError)
@@ -243,6 +245,33 @@ def gait_cache(
 ) -> GaitCache:
     """The workers' gait cache (read side: cache hits, gait ids), over this process's client."""
     return GaitCache(_redis(settings.resolved_cache_url, settings), space=space)
+
+
+def load_feasibility_map(client: redis.Redis, *, model_id: str,
+                         options_hash: str) -> FeasibilityMap | None:
+    """The feasibility map ``gaitpref precompute`` stored for one (model, solver options), or
+    None if there is none."""
+    raw = client.get(feasibility_key(model_id, options_hash))
+    return None if raw is None else FeasibilityMap.model_validate_json(raw)
+
+
+def feasibility_map_of(settings: OptimizerClientSettings, *,
+                       params: AmberParams | None = None) -> FeasibilityMap | None:
+    """The stored feasibility map of the gaits these settings request (the gait cache's Redis,
+    the robot model, ``settings.solver_options``), or None.
+
+    Raises:
+        ServiceUnavailableError: the cache's Redis is unreachable.
+    """
+    model_id = (params or AmberParams()).model_id
+    try:
+        return load_feasibility_map(_redis(settings.resolved_cache_url, settings),
+                                    model_id=model_id,
+                                    options_hash=settings.solver_options.options_hash())
+    except TRANSIENT_REDIS_ERRORS as exc:
+        raise ServiceUnavailableError(
+            f"gait cache: the feasibility map could not be read ({exc}). Fix: start Redis "
+            "or check GAITPREF_OPTIMIZER_CACHE_URL") from exc
 
 
 class BatchHandle:

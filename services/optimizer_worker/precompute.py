@@ -632,13 +632,6 @@ def run_precompute(
     )
 
 
-def load_feasibility_map(client: redis.Redis, *, model_id: str,
-                         options_hash: str) -> FeasibilityMap | None:
-    """The stored map of one (model, options), or None."""
-    raw = client.get(feasibility_key(model_id, options_hash))
-    return None if raw is None else FeasibilityMap.model_validate_json(raw)
-
-
 # ---- the command -----------------------------------------------------------------------------
 def _progress_columns() -> list[Any]:
     from rich.progress import (

@@ -21,9 +21,8 @@ from rich.console import Console
 
 from services.local.harness import WorkerProcess, gaitpref_process
 from services.optimizer_worker.cache import GaitCache
-from services.optimizer_worker.client import make_client_app
+from services.optimizer_worker.client import load_feasibility_map, make_client_app
 from services.optimizer_worker.precompute import (
-    load_feasibility_map,
     precompute_command,
     region_from_ranges,
     run_precompute,

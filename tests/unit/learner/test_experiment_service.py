@@ -827,3 +827,58 @@ def test_undoing_a_label_that_changed_the_next_batch_archives_it(
         learner.ask()
         assert [o.op for o in rec.ops()] == ["ask", "tell", "ask"]
     assert svc.learner.state_dict() == learner.state_dict() == rec.learner_state
+
+
+# ---- the feasibility map of a precompute -----------------------------------------------------
+def test_a_new_experiment_starts_from_the_feasibility_maps_infeasible_actions(
+    redis_server: str, store: ExperimentStore, solver: CelerySolveClient, robot: RobotClient
+) -> None:
+    """The map ``gaitpref precompute`` stored for the client's model and solver options (real
+    Redis): its failed actions, not its solved or timed-out ones, go into a new experiment's
+    initial learner state (what an undo replays from); a resumed experiment keeps its own."""
+    from services.optimizer_worker.precompute import feasibility_map
+    from shared.schemas.feasibility import PrecomputeOutcome
+
+    grid = SPACE.grid()
+    failed = grid[grid[:, 0] >= 0.45]  # every grid action at 0.45 m/s and faster
+    solved, late = grid[0], grid[1]
+    outcomes = [PrecomputeOutcome(action=a.tolist(), kind="failed", status="Infeasible",
+                                  recorded_at_s=1.0) for a in failed]
+    outcomes += [PrecomputeOutcome(action=solved.tolist(), kind="solved",
+                                   status="Solve_Succeeded", recorded_at_s=1.0),
+                 PrecomputeOutcome(action=late.tolist(), kind="timed_out",
+                                   status="Maximum_CpuTime_Exceeded", recorded_at_s=1.0)]
+    model_id, ohash = solver.params.model_id, solver.settings.solver_options.options_hash()
+    key = keys.feasibility_key(model_id, ohash)
+    client = redis_client(RedisSettings(url=redis_server))
+    assert not client.exists(key) and solver.known_infeasible() == []  # no map: none
+    fmap = feasibility_map(SPACE, outcomes, model_id=model_id, options_hash=ohash, now_s=1.0)
+    client.set(key, fmap.model_dump_json())
+    try:
+        known = solver.known_infeasible()
+        assert sorted(map(tuple, known)) == sorted(map(tuple, failed.tolist()))
+        eid = f"kf-{uuid.uuid4().hex[:6]}"
+        svc = ExperimentService(experiment_id=eid, store=store, solver=solver, robot=robot,
+                                known_infeasible=known, clock=lambda: 1000.0)
+        rec = svc.open()
+        expected = make_learner(rec.config, SPACE)
+        expected.set_known_infeasible(known)
+        assert rec.initial_learner_state == expected.state_dict() == rec.learner_state
+        assert len(svc.learner.known_infeasible) == len(failed)
+        # the same learner without the map would propose differently after one answer
+        for lrn in (svc.learner, expected, plain := make_learner(rec.config, SPACE)):
+            first = lrn.ask()  # the first, uniformly random batch: not affected
+            lrn.tell([(0, 1)])
+        batches = [lrn.ask() for lrn in (svc.learner, expected, plain)]
+        assert np.array_equal(batches[0], batches[1])
+        assert not np.array_equal(batches[0], batches[2])
+        new = [a for a in batches[0] if not np.all(first == a, axis=1).any()]
+        assert new and not any(np.all(failed == a, axis=1).any() for a in new)
+        # resumed with another map: the stored experiment keeps its own set
+        again = ExperimentService(experiment_id=eid, store=store, solver=solver, robot=robot,
+                                  known_infeasible=[], clock=lambda: 1000.0)
+        assert again.open().initial_learner_state == rec.initial_learner_state
+        assert len(again.learner.known_infeasible) == len(failed)
+    finally:
+        client.delete(key)
+    assert solver.known_infeasible() == []
