@@ -263,15 +263,10 @@ def feasibility_map_of(settings: OptimizerClientSettings, *,
     Raises:
         ServiceUnavailableError: the cache's Redis is unreachable.
     """
-    model_id = (params or AmberParams()).model_id
-    try:
+    with _reachable("feasibility map", settings):
         return load_feasibility_map(_redis(settings.resolved_cache_url, settings),
-                                    model_id=model_id,
+                                    model_id=(params or AmberParams()).model_id,
                                     options_hash=settings.solver_options.options_hash())
-    except TRANSIENT_REDIS_ERRORS as exc:
-        raise ServiceUnavailableError(
-            f"gait cache: the feasibility map could not be read ({exc}). Fix: start Redis "
-            "or check GAITPREF_OPTIMIZER_CACHE_URL") from exc
 
 
 class BatchHandle:
