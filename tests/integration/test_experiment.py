@@ -36,6 +36,7 @@ from services.learner.experiment_store import ExperimentStore
 from services.learner.linecospar import LineCoSparNLP
 from services.local.harness import (
     EmbeddedRobot,
+    ExperimentServiceThread,
     ManagedProcess,
     gaitpref_process,
     wait_record,
@@ -203,27 +204,14 @@ def test_the_last_answer_is_acknowledged_though_it_ends_the_run(
     operator = client(eid)
     settings = service_settings(eid, redis_server, robot, random_seed=0, max_iterations=1,
                                 finished_linger_s=0.0)
-    done = threading.Event()
-    result: dict[str, Any] = {}
-
-    def serve() -> None:
-        try:
-            result["record"] = run_service(settings=settings)
-        except Exception as exc:  # reported by the assertions below
-            result["error"] = exc
-        done.set()
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    try:
+    with ExperimentServiceThread(settings) as service:  # an error it raised fails the exit
         rec = wait_record(store, eid, awaiting, timeout_s=240)
         ack = operator.prefer(preference_for(rec), timeout_s=15.0)
         assert ack.accepted and not ack.duplicate
-        assert done.wait(30.0), "the service did not end after the last iteration"
-    finally:
-        thread.join(timeout=60)
-    assert "error" not in result, result.get("error")
-    assert result["record"].status == "finished" and result["record"].iterations_done == 1
+        service.thread.join(timeout=30.0)
+        assert not service.thread.is_alive(), "the service did not end after the last iteration"
+    record = service.result["record"]
+    assert record.status == "finished" and record.iterations_done == 1
 
 
 def test_killed_service_resumes_from_redis(
